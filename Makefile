@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m shovel.daemon.demo
+	$(BIN)/python -m shovel.daemon.cli.demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

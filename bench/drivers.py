@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from can_board_sim import CANBoardSim  # noqa: E402
 from rt100_board_sim import RT100BoardSim  # noqa: E402
 
-from shovel.daemon.config import load_config  # noqa: E402
+from shovel.config.rig import load_config  # noqa: E402
 from shovel.drivers import can_io  # noqa: E402
 from shovel.drivers import rt100_protocol as proto  # noqa: E402
 from shovel.drivers.registry import make_driver  # noqa: E402

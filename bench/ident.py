@@ -36,10 +36,9 @@ from _machine import cpu_model  # bench/_machine.py, beside this file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
-from shovel.daemon.config import load_config  # noqa: E402
-from shovel.drivers.loopback import LoopbackPlant  # noqa: E402
+from shovel.config.errors import IdentAborted  # noqa: E402
+from shovel.config.rig import load_config  # noqa: E402
 from shovel.drivers.registry import make_driver  # noqa: E402
-from shovel.ident.errors import IdentAborted  # noqa: E402
 from shovel.ident.experiment import (  # noqa: E402
     PIDController,
     ident_settings,
@@ -48,7 +47,8 @@ from shovel.ident.experiment import (  # noqa: E402
     with_overrides,
 )
 from shovel.ident.pipeline import identify  # noqa: E402
-from shovel.planning.models import load_models  # noqa: E402
+from shovel.planning.control.models import load_models  # noqa: E402
+from shovel.planning.control.plant import LoopbackPlant
 
 
 def pct(samples, q: float) -> float:

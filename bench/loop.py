@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from _machine import cpu_model  # bench/_machine.py, beside this file
 
-from shovel.daemon.config import default_config_path, load_config
+from shovel.config.rig import default_config_path, load_config
 from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess
 

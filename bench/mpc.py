@@ -31,11 +31,11 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
-    from shovel.daemon.config import load_config
-    from shovel.drivers.loopback import LoopbackPlant
-    from shovel.planning.controller import PlaneController
-    from shovel.planning.field import parse_field
-    from shovel.planning.models import load_models
+    from shovel.config.rig import load_config
+    from shovel.planning.coarse.field import parse_field
+    from shovel.planning.control.controller import PlaneController
+    from shovel.planning.control.models import load_models
+    from shovel.planning.control.plant import LoopbackPlant
 
     cfg = load_config()
     models = load_models(cfg.models_path, axes=list(cfg.axes))

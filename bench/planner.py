@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from _machine import cpu_model  # bench/_machine.py, beside this file
 
-from shovel.planning.field import Field
-from shovel.planning.planner import plan
+from shovel.planning.coarse.field import Field
+from shovel.planning.coarse.planner import plan
 
 
 @dataclass

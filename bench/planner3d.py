@@ -27,8 +27,8 @@ import sys
 
 import numpy as np
 
-from shovel.planning.field import Field
-from shovel.planning.planner import plan
+from shovel.planning.coarse.field import Field
+from shovel.planning.coarse.planner import plan
 
 SIZES = (10, 50, 100)
 

@@ -36,10 +36,10 @@ import numpy as np
 from _machine import cpu_model  # bench/_machine.py, beside this file
 from loop import HOG, bench_config, pct  # bench/loop.py, beside this file
 
-from shovel.daemon.config import load_config
+from shovel.config.rig import load_config
 from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess
-from shovel.planning.field import load_field, points_in_obstacles
+from shovel.planning.coarse.field import load_field, points_in_obstacles
 
 
 def rss_mb(pid: int) -> float:

@@ -31,7 +31,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from shovel.daemon.errors import BusError, NoDaemon
+from shovel.config.errors import BusError, NoDaemon
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: the queryables of the daemon, one worker each
@@ -221,7 +221,7 @@ class DaemonBus:
         return on_query
 
     def _reply(self, query, reply: dict) -> None:
-        from shovel.daemon.cli import dumps
+        from shovel.daemon.jsonio import dumps
 
         try:
             query.reply(query.key_expr, dumps(reply).encode())
@@ -282,7 +282,7 @@ class BusClient:
 
     def query(self, kind: str, request: dict | bytes, timeout: float = 10.0) -> dict:
         """Ask the daemon's queryable ``kind``; its JSON reply (NoDaemon if none came)."""
-        from shovel.daemon.cli import dumps
+        from shovel.daemon.jsonio import dumps
 
         payload = request if isinstance(request, bytes) else dumps(request).encode()
         key = getattr(self.keys, kind)

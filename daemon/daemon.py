@@ -22,23 +22,16 @@ from typing import Any
 
 import numpy as np
 
+from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, decode_json
-from shovel.daemon.errors import StartupFailed
-from shovel.daemon.goals import (
-    InvalidGoal,
-    PlannerProcess,
-    check_target,
-    parse_goal_request,
-    plane_travel,
-)
+from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
 from shovel.daemon.lifecycle import Lifecycle, Verdict
 from shovel.daemon.logger import McapLogger
 from shovel.daemon.loop import ControlLoop
 from shovel.daemon.realtime import apply_realtime
 from shovel.daemon.sdnotify import Notifier
-from shovel.planning.errors import InvalidConfig, ShovelError
-from shovel.planning.turning import plane_axis_limits
-from shovel.planning.turning3d import space_axis_limits
+from shovel.planning.coarse.turning import plane_axis_limits
+from shovel.planning.coarse.turning3d import space_axis_limits
 
 
 @dataclass
@@ -134,7 +127,7 @@ class DaemonSettings:
 
 def make_controller(cfg):
     """The rig's MPC (issue 4) with its ``[mpc]`` settings."""
-    from shovel.planning.controller import PlaneController
+    from shovel.planning.control.controller import PlaneController
 
     return PlaneController(cfg)
 
@@ -175,7 +168,7 @@ class Daemon:
 
     # -- start-up and shutdown ---------------------------------------------------------
     def _load_field(self):
-        from shovel.planning.field import Field, load_field
+        from shovel.planning.coarse.field import Field, load_field
 
         if self.cfg.field_path is not None:
             return load_field(self.cfg.field_path, max_obstacles=self.s.max_obstacles)
@@ -405,8 +398,8 @@ class Daemon:
         return reply
 
     def _field(self, obj: Any) -> dict:
-        from shovel.planning.errors import InvalidField, StartInObstacle
-        from shovel.planning.field import first_obstacle_containing, parse_field
+        from shovel.config.errors import InvalidField, StartInObstacle
+        from shovel.planning.coarse.field import first_obstacle_containing, parse_field
 
         try:
             field = parse_field(obj, source="field request", max_obstacles=self.s.max_obstacles)

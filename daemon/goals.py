@@ -31,35 +31,19 @@ from typing import Any
 
 import numpy as np
 
-from shovel.planning.errors import (
+from shovel.config.errors import (
     GoalInObstacle,
     InvalidField,
+    InvalidGoal,
     OutOfBounds,
-    PlanningError,
+    PlannerFailed,
+    PlanningTimeout,
     ShovelError,
 )
 
 GOAL_KEYS = {"target", "field", "radius", "turn"}
 TURNS = ("circle", "ellipse")
 FIELD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
-
-
-class InvalidGoal(ShovelError):
-    """A goal request whose shape is wrong (not an object, bad target, bad option)."""
-
-    code = "invalid_goal"
-
-
-class PlannerFailed(PlanningError):
-    """The planner process died or failed in an unexpected way (it is restarted)."""
-
-    code = "planner_failed"
-
-
-class PlanningTimeout(PlanningError):
-    """The coarse planner did not answer within the configured time."""
-
-    code = "planning_timeout"
 
 
 @dataclass
@@ -84,7 +68,7 @@ def _finite(v: Any, what: str) -> float:
 
 def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
     """A field named in a request: a file ``NAME.json`` in one of ``dirs``, nothing else."""
-    from shovel.planning.field import load_field
+    from shovel.planning.coarse.field import load_field
 
     if not isinstance(name, str) or not FIELD_NAME.match(name) or ".." in name:
         raise InvalidField(f"field name {str(name)[:60]!r} is not a plain name "
@@ -100,7 +84,7 @@ def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
 def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
                        max_obstacles: int = 2000) -> GoalRequest:
     """Check a decoded request's shape; :class:`InvalidGoal`/:class:`InvalidField` if wrong."""
-    from shovel.planning.field import _vector, parse_field
+    from shovel.planning.coarse.field import _vector, parse_field
 
     if not isinstance(obj, dict):
         raise InvalidGoal(f"a goal request must be a JSON object, got {type(obj).__name__}")
@@ -150,7 +134,7 @@ def plane_travel(cfg) -> np.ndarray:
 def check_target(field, target: np.ndarray, travel: np.ndarray, margin: float,
                  plane: tuple[str, ...]) -> None:
     """Bounds, travel and obstacles; the typed error with its reason if the target fails."""
-    from shovel.planning.field import check_in_bounds, first_obstacle_containing
+    from shovel.planning.coarse.field import check_in_bounds, first_obstacle_containing
 
     check_in_bounds(field, target, "target")
     bad = np.nonzero((target < travel[0]) | (target > travel[1]))[0]
@@ -178,7 +162,7 @@ def _planner_main(conn, nice: int) -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass
-    from shovel.planning.planner import plan  # import once, up front
+    from shovel.planning.coarse.planner import plan  # import once, up front
 
     conn.send(("ready", None))
     while True:
@@ -231,10 +215,9 @@ class PlannerProcess:
 
     def plan(self, **kwargs: Any):
         """``plan(**kwargs)`` in the worker; its typed error re-raised here."""
-        from shovel.planning import errors
+        from shovel.config import errors
 
-        known = {**vars(errors), "PlannerFailed": PlannerFailed,
-                 "PlanningTimeout": PlanningTimeout}
+        known = vars(errors)
         with self._lock:
             if self._proc is None or not self._proc.is_alive():
                 self.restarts += self._proc is not None

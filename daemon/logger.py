@@ -131,8 +131,8 @@ class LoggerStats:
     dropped: int = 0
     files: int = 0
     chunks_flushed: int = 0
-    lost: int = 0          # records not confirmed on disk after a write failure (the
-    #                        chunk in flight may have made it: at most one chunk too many)
+    lost: int = 0          # records that are not readable in the file after a write
+    #                        failure (counted by reading the abandoned file back)
 
 
 def log_file_name(rig: str, started: float, part: int) -> str:
@@ -185,6 +185,7 @@ class McapLogger:
         self.error: BaseException | None = None
         self._write_error: OSError | None = None
         self._pending = 0      # records written since the last successful flush
+        self._in_file = 0      # records written to the current file
         self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
         self._thread: threading.Thread | None = None
         self._started = time.time()
@@ -296,6 +297,7 @@ class McapLogger:
         self._writer.flush()
         self.paths.append(path)
         self.stats.files += 1
+        self._in_file = 0
         self._last_flush = time.monotonic()
         self._last_fsync = self._last_flush
         self._dirty = False
@@ -314,7 +316,7 @@ class McapLogger:
 
     def _write(self, topic: str, t: int, message: Any) -> None:
         if isinstance(message, dict):
-            from shovel.daemon.cli import dumps
+            from shovel.daemon.jsonio import dumps
 
             data = dumps(message).encode()
         elif isinstance(message, str):
@@ -325,6 +327,7 @@ class McapLogger:
                                  publish_time=t)
         self.stats.written += 1
         self._pending += 1
+        self._in_file += 1
         self._dirty = True
 
     def _report_drops(self) -> None:
@@ -411,15 +414,17 @@ class McapLogger:
     def _abandon(self, e: OSError) -> None:
         """The file cannot be written: leave it as it is (readable to its last chunk)."""
         self._write_error = e
-        # the records since the last good flush may not have reached the file whole
-        self.stats.lost += self._pending
-        self.stats.written -= self._pending
-        self._pending = 0
         stream, self._writer, self._stream = self._stream, None, None
         try:
             stream.close()
         except OSError:
             pass  # closing flushes the buffer, which fails the same way
+        # which of the records since the last good flush reached the file whole is only
+        # known by reading it back (a chunk closed before the failing write may have)
+        unreadable = max(0, self._in_file - _count_messages(self.paths[-1]))
+        self.stats.lost += unreadable
+        self.stats.written -= unreadable
+        self._pending = 0
 
     def _reopen(self) -> None:
         if self._writer is not None:
@@ -471,11 +476,33 @@ def read_log(path: str | Path, topics: set[str] | None = None) -> LogContents:
     return LogContents(msgs, status.get("finalized", False), status.get("truncated", False))
 
 
+def _count_messages(path: Path) -> int:
+    """How many messages of ``path`` are readable (up to a truncated or damaged tail)."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    n = 0
+    try:
+        with open(path, "rb") as fh:
+            records = StreamReader(fh, skip_magic=False).records
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    break
+                except Exception:  # the cut-off tail
+                    break
+                n += isinstance(rec, Message)
+    except OSError:
+        return 0
+    return n
+
+
 def _read(path: Path, topics: set[str] | None, status: dict | None) -> Iterator[LogMessage]:
     from mcap.records import Channel, Footer, Message
     from mcap.stream_reader import StreamReader
 
-    from shovel.daemon.errors import LogUnreadable
+    from shovel.config.errors import LogUnreadable
 
     try:
         fh = open(path, "rb")  # noqa: SIM115 - closed below

@@ -121,7 +121,7 @@ def plot_log(contents: LogContents, out: str | Path, title: str = "") -> Path:
         by.setdefault(m.topic, []).append(m.data)
     states = [s for s in by.get("/state", []) if s.get("plane")]
     if not states:
-        from shovel.daemon.errors import LogUnreadable
+        from shovel.config.errors import LogUnreadable
 
         raise LogUnreadable(f"{title or 'log'}: no /state messages to plot")
     t = np.array([s["t"] for s in states]) - states[0]["t"]

@@ -146,7 +146,7 @@ def _encode(obj: Any) -> bytes:
     try:
         return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
     except (TypeError, ValueError):
-        from shovel.daemon.cli import dumps
+        from shovel.daemon.jsonio import dumps
 
         return dumps(obj).encode()
 
@@ -180,7 +180,7 @@ class ControlLoop:
     driver
         An opened-on-:meth:`start` :class:`~shovel.drivers.base.Driver`.
     controller
-        A :class:`~shovel.planning.controller.PlaneController`-like object: ``set_plan``,
+        A :class:`~shovel.planning.control.controller.PlaneController`-like object: ``set_plan``,
         ``hold``, ``reset``, ``step(counts, dt) -> ControlStep``.
     lifecycle
         The state machine (tolerance, settle time).

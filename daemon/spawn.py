@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from shovel.daemon.errors import StartupFailed
+from shovel.config.errors import StartupFailed
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
@@ -72,7 +72,7 @@ class DaemonProcess:
 
     def start(self, timeout: float = 60.0) -> DaemonProcess:
         """Start it and wait until its liveliness token is on the bus."""
-        from shovel.daemon.errors import NoDaemon
+        from shovel.config.errors import NoDaemon
 
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed in wait()

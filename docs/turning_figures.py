@@ -15,10 +15,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from shovel.planning.errors import NoPath  # noqa: E402
-from shovel.planning.field import load_field, parse_field  # noqa: E402
-from shovel.planning.planner import plan  # noqa: E402
-from shovel.planning.turning import draw_smooth_route  # noqa: E402
+from shovel.config.errors import NoPath  # noqa: E402
+from shovel.planning.coarse.field import load_field, parse_field  # noqa: E402
+from shovel.planning.coarse.planner import plan  # noqa: E402
+from shovel.planning.coarse.turning import draw_smooth_route  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
 

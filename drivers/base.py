@@ -35,74 +35,21 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from shovel.planning.errors import InvalidConfig, ShovelError
+from shovel.config.errors import (
+    AxisStalled,
+    DriverFault,
+    EncoderJump,
+    FaultLatched,
+    InvalidCommand,
+    InvalidConfig,
+    LinkLost,
+    NotOpen,
+    ProtocolError,
+    StaleReading,
+)
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import RigConfig
-
-
-class DriverFault(ShovelError):
-    """The hardware (or its link) failed; outputs have been zeroed."""
-
-    code = "driver_fault"
-
-    def __init__(self, message: str, axis: str | None = None) -> None:
-        super().__init__(message)
-        self.axis = axis
-
-    def to_json(self) -> dict:
-        d = super().to_json()
-        if self.axis is not None:
-            d["axis"] = self.axis
-        return d
-
-
-class NotOpen(DriverFault):
-    """``read``/``write`` on a driver that is not open."""
-
-    code = "driver_not_open"
-
-
-class LinkLost(DriverFault):
-    """The connection to the hardware is gone (cable, port, bus, silent board)."""
-
-    code = "link_lost"
-
-
-class ProtocolError(DriverFault):
-    """The hardware answered, but not with what the protocol allows (garbage, bad ack)."""
-
-    code = "protocol_error"
-
-
-class StaleReading(DriverFault):
-    """The newest reading is older than the configured age."""
-
-    code = "stale_reading"
-
-
-class EncoderJump(DriverFault):
-    """An encoder moved further between two readings than the axis physically can."""
-
-    code = "encoder_jump"
-
-
-class AxisStalled(DriverFault):
-    """An axis commanded to move did not (a stuck axis, a blown amplifier, a jam)."""
-
-    code = "axis_stalled"
-
-
-class InvalidCommand(DriverFault):
-    """A command that is not a finite number, or for an axis the driver does not have."""
-
-    code = "invalid_command"
-
-
-class FaultLatched(DriverFault):
-    """A write after a fault, before ``reset()``; outputs stay at zero."""
-
-    code = "fault_latched"
+    from shovel.config.rig import RigConfig
 
 
 @dataclass(frozen=True)

@@ -37,12 +37,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
 from shovel.drivers import pwm
-from shovel.drivers.base import LinkLost, ProtocolError, Reading, SafeDriver
-from shovel.planning.errors import InvalidConfig
+from shovel.drivers.base import Reading, SafeDriver
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import RigConfig
+    from shovel.config.rig import RigConfig
 
 ENCODER = struct.Struct("<iHBB")
 COMMAND = struct.Struct("<4h")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shovel.planning.errors import InvalidConfig
+from shovel.config.errors import InvalidConfig
 
 
 @dataclass(frozen=True)

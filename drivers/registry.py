@@ -10,11 +10,11 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from shovel.config.errors import InvalidConfig
 from shovel.drivers.base import SafeDriver, driver_options
-from shovel.planning.errors import InvalidConfig
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import RigConfig
+    from shovel.config.rig import RigConfig
 
 #: name -> (module, class); modules are imported only when their back end is chosen
 DRIVERS: dict[str, tuple[str, str]] = {

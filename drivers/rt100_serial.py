@@ -24,12 +24,12 @@ import time
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
+from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
 from shovel.drivers import rt100_protocol as proto
-from shovel.drivers.base import LinkLost, ProtocolError, Reading, SafeDriver
-from shovel.planning.errors import InvalidConfig
+from shovel.drivers.base import Reading, SafeDriver
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import RigConfig
+    from shovel.config.rig import RigConfig
 
 
 class RT100SerialDriver(SafeDriver):
@@ -111,7 +111,7 @@ class RT100SerialDriver(SafeDriver):
                 f"at {self.baudrate} baud ({self.rate.bytes} bytes); [rig] step "
                 f"{self.step:g} s is shorter than the {self.rate.min_step:g} s this sustains")
         if counts_per_s is None:
-            from shovel.planning.models import load_models
+            from shovel.planning.control.models import load_models
 
             models = load_models(cfg.models_path, list(self.axes))
             counts_per_s = {a: models[a].velocity_gain() for a in self.axes}

@@ -40,13 +40,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from shovel.ident.errors import IdentAborted, IdentRefused, InvalidRecord
-from shovel.planning.errors import InvalidConfig
+from shovel.config.errors import IdentAborted, IdentRefused, InvalidConfig, InvalidRecord
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import AxisConfig, RigConfig
+    from shovel.config.rig import AxisConfig, RigConfig
     from shovel.drivers.base import Driver
-    from shovel.planning.models import AxisModel
+    from shovel.planning.control.models import AxisModel
 
 #: phases of a run, as stored in :attr:`Record.phase`
 APPROACH, SETTLE, MEASURE, FADE_OUT = 0, 1, 2, 3
@@ -367,7 +366,7 @@ class ExperimentPlan:
 def prior_model(cfg: RigConfig, axis: str) -> AxisModel:
     """The axis's model from the rig's model file, else an integrator at the axis's
     configured top speed (used only to predict the excursion and check stability)."""
-    from shovel.planning.models import AxisModel, load_models
+    from shovel.planning.control.models import AxisModel, load_models
 
     try:
         models = load_models(cfg.models_path)
@@ -657,7 +656,7 @@ def run_experiment(driver: Driver, cfg: RigConfig, axis: str, settings: IdentSet
     sustained. That, a driver fault or leaving the guard band stops the run with the
     outputs zeroed and raises :class:`IdentAborted` carrying the partial record.
     """
-    from shovel.drivers.base import DriverFault
+    from shovel.config.errors import DriverFault
 
     if axis not in cfg.axes:
         raise IdentRefused(f"unknown axis {axis!r} (axes: {', '.join(cfg.axes)})")
@@ -676,7 +675,7 @@ def run_experiment(driver: Driver, cfg: RigConfig, axis: str, settings: IdentSet
 def run_plan(driver: Driver, plan: ExperimentPlan,
              progress: ProgressFn | None = None) -> Record:
     """The loop of :func:`run_experiment` for a plan already made (see there)."""
-    from shovel.drivers.base import DriverFault
+    from shovel.config.errors import DriverFault
 
     s, axis, n = plan.settings, plan.axis, plan.steps
     dt = 1.0 / plan.rate

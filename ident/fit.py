@@ -46,9 +46,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shovel.ident.errors import FitFailed
+from shovel.config.errors import FitFailed
 from shovel.ident.frf import FrequencyResponse
-from shovel.planning.models import AxisModel
+from shovel.planning.control.models import AxisModel
 
 #: coherences are clipped to this before weighting (a perfect bin gets a finite weight)
 MAX_COHERENCE = 0.9999

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shovel.ident.errors import InvalidRecord
+from shovel.config.errors import InvalidRecord
 from shovel.ident.experiment import Record, snap_to_grid
 
 

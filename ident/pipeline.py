@@ -15,10 +15,10 @@ import numpy as np
 from shovel.ident.experiment import IdentSettings, Record
 from shovel.ident.fit import FittedModel, fit_frf
 from shovel.ident.frf import FrequencyResponse, SineCheck, record_frf
-from shovel.planning.models import AxisModel, load_models, write_models
+from shovel.planning.control.models import AxisModel, load_models, write_models
 
 if TYPE_CHECKING:
-    from shovel.daemon.config import RigConfig
+    from shovel.config.rig import RigConfig
 
 
 @dataclass

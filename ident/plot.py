@@ -9,7 +9,7 @@ import numpy as np
 
 from shovel.ident.fit import FittedModel
 from shovel.ident.frf import FrequencyResponse, SineCheck
-from shovel.planning.models import AxisModel
+from shovel.planning.control.models import AxisModel
 
 
 def _phase(h: np.ndarray) -> np.ndarray:

@@ -21,8 +21,8 @@ import can
 import numpy as np
 
 from shovel.drivers import can_io, pwm
-from shovel.drivers.loopback import LoopbackPlant
-from shovel.planning.models import load_models
+from shovel.planning.control.models import load_models
+from shovel.planning.control.plant import LoopbackPlant
 
 
 class CANBoardSim:

@@ -149,7 +149,7 @@ def assert_every_cycle(cycles: list[int], first: int = 0) -> None:
 def rig_file(out: Path, **replace: str) -> Path:
     """The default rig file with its paths made absolute and ``key = value`` lines
     replaced (``rig_file(tmp, compression='"none"')``), written to ``out``."""
-    from shovel.daemon.config import default_config_path, load_config
+    from shovel.config.rig import default_config_path, load_config
 
     src = default_config_path()
     cfg = load_config(src)

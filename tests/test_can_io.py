@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 from can_board_sim import CANBoardSim
 
-from shovel.daemon.config import load_config
+from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError, StaleReading
+from shovel.config.rig import load_config
 from shovel.drivers import can_io, pwm
-from shovel.drivers.base import LinkLost, ProtocolError, StaleReading
 from shovel.drivers.can_io import CANIODriver
 from shovel.drivers.registry import make_driver
-from shovel.planning.errors import InvalidConfig
 
 _n = itertools.count()
 

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
-from shovel.drivers.loopback import LoopbackPlant
-from shovel.planning.controller import PlaneController
-from shovel.planning.field import parse_field
-from shovel.planning.models import load_models
-from shovel.planning.sim import SimOptions, simulate
+from shovel.config.rig import load_config
+from shovel.planning.coarse.field import parse_field
+from shovel.planning.control.controller import PlaneController
+from shovel.planning.control.models import load_models
+from shovel.planning.control.plant import LoopbackPlant
+from shovel.planning.study.sim import SimOptions, simulate
 
 # a small field in the plane's units (shoulder deg, z mm): around a box's corner and
 # between two boxes

@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
-from shovel.planning.controller import PlaneController
-from shovel.planning.models import AxisModel
+from shovel.config.rig import load_config
+from shovel.planning.control.controller import PlaneController
+from shovel.planning.control.models import AxisModel
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ import pytest
 
 from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess
-from shovel.planning.field import load_field, points_in_obstacles
+from shovel.planning.coarse.field import load_field, points_in_obstacles
 
 FIELD = load_field("narrow-passage")
 #: the simulated rig starts at the field's start
@@ -281,7 +281,7 @@ def test_sigkill_leaves_a_log_readable_to_its_last_chunk(tmp_path):
 def test_make_demo_runs_to_arrival(tmp_path):
     """`make demo`: plan picture, daemon on the loopback rig, goal through the passage,
     arrival, clean stop, the log's summary, plot and where it is."""
-    out = subprocess.run([sys.executable, "-m", "shovel.daemon.demo", str(tmp_path),
+    out = subprocess.run([sys.executable, "-m", "shovel.daemon.cli.demo", str(tmp_path),
                           "--timeout", "90"], capture_output=True, text=True, timeout=150)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert (tmp_path / "narrow-passage.png").read_bytes()[:4] == b"\x89PNG"

@@ -10,8 +10,8 @@ import time
 
 import pytest
 
+from shovel.config.errors import LogUnreadable, NoDaemon
 from shovel.daemon.bus import BusClient, DaemonBus, decode_json
-from shovel.daemon.errors import LogUnreadable, NoDaemon
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode
 from shovel.daemon.logger import SCHEMAS, McapLogger, read_log
 from shovel.daemon.sdnotify import Notifier

@@ -7,8 +7,7 @@ import math
 import pytest
 from driver_harness import HARNESSES
 
-from shovel.daemon.config import load_config
-from shovel.drivers.base import (
+from shovel.config.errors import (
     AxisStalled,
     DriverFault,
     EncoderJump,
@@ -16,9 +15,10 @@ from shovel.drivers.base import (
     InvalidCommand,
     LinkLost,
     NotOpen,
-    Reading,
     StaleReading,
 )
+from shovel.config.rig import load_config
+from shovel.drivers.base import Reading
 
 STEP = 0.03
 

@@ -26,7 +26,7 @@ from rig_watch import (
     zero_outputs,
 )
 
-from shovel.daemon.config import load_config
+from shovel.config.rig import load_config
 from shovel.daemon.spawn import DaemonProcess
 
 CFG = load_config()
@@ -184,7 +184,7 @@ def test_sigkill_mid_move_leaves_every_cycle_up_to_the_last_chunk(tmp_path):
 
 
 def test_field_for_tests_is_valid_for_the_rig():
-    from shovel.planning.field import parse_field
+    from shovel.planning.coarse.field import parse_field
 
     f = parse_field(FIELD)
     assert f.n == 1 and f.dim == len(CFG.plane)

@@ -26,8 +26,8 @@ from rig_watch import (
     zero_outputs,
 )
 
+from shovel.config.rig import load_config
 from shovel.daemon.bus import BusClient
-from shovel.daemon.config import load_config
 from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess, free_endpoint
 

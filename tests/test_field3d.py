@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
+from shovel.config.errors import GoalInObstacle, InvalidField, NoPath, OutOfBounds
 from shovel.daemon.cli import main
-from shovel.planning.errors import GoalInObstacle, InvalidField, NoPath, OutOfBounds
-from shovel.planning.field import load_field, parse_field, points_in_obstacles
-from shovel.planning.planner import plan, polyline_length
-from shovel.planning.search import dijkstra
-from shovel.planning.visibility import VisibilityGraph, segments_clear
-from shovel.planning.visibility3d import (
+from shovel.planning.coarse.field import load_field, parse_field, points_in_obstacles
+from shovel.planning.coarse.planner import plan, polyline_length
+from shovel.planning.coarse.search import dijkstra
+from shovel.planning.coarse.visibility import VisibilityGraph, segments_clear
+from shovel.planning.coarse.visibility3d import (
     DEFAULT_PIECES,
     direction_blocked_3d,
     direction_code_3d,
@@ -327,7 +327,7 @@ def test_human_summary_names_the_spacing(capsys):
 
 def test_three_axis_rig_extends_the_default():
     from shovel.config import CONFIG_DIR
-    from shovel.daemon.config import load_config
+    from shovel.config.rig import load_config
 
     base, rig3d = load_config(), load_config(CONFIG_DIR / "rig3d.toml")
     assert rig3d.plane == ("shoulder", "z", "elbow")
@@ -338,8 +338,8 @@ def test_three_axis_rig_extends_the_default():
 
 
 def test_extends_errors_are_typed(tmp_path):
-    from shovel.daemon.config import load_config
-    from shovel.planning.errors import InvalidConfig
+    from shovel.config.errors import InvalidConfig
+    from shovel.config.rig import load_config
 
     loop = tmp_path / "a.toml"
     loop.write_text('extends = "a.toml"\n')
@@ -358,7 +358,7 @@ def test_extends_errors_are_typed(tmp_path):
 # --- turning limits in 3D -----------------------------------------------------------------
 
 def smooth_route_is_free(p) -> bool:
-    from shovel.planning.turning3d import _dense, route_enters_obstacles_3d
+    from shovel.planning.coarse.turning3d import _dense, route_enters_obstacles_3d
 
     segs = p.segments
     if route_enters_obstacles_3d(segs, p.field).any():
@@ -372,7 +372,7 @@ def smooth_route_is_free(p) -> bool:
 
 
 def check_smooth(p):
-    from shovel.planning.turning3d import _dense, segment_lengths_3d
+    from shovel.planning.coarse.turning3d import _dense, segment_lengths_3d
 
     segs = p.segments
     assert segs[0]["from"] == p.waypoints[0].tolist()
@@ -420,8 +420,8 @@ def test_a_larger_turning_radius_takes_another_route_in_the_truck_field():
 
 def test_turning_ellipsoid_from_the_three_axis_rig(capsys):
     from shovel.config import CONFIG_DIR
-    from shovel.daemon.config import load_config
-    from shovel.planning.turning3d import space_axis_limits, turn_shape_3d
+    from shovel.config.rig import load_config
+    from shovel.planning.coarse.turning3d import space_axis_limits, turn_shape_3d
 
     limits = space_axis_limits(load_config(CONFIG_DIR / "rig3d.toml"))
     shape = turn_shape_3d(turn="ellipse", axis_limits=limits)
@@ -444,7 +444,7 @@ def test_turning_ellipsoid_from_the_three_axis_rig(capsys):
 
 
 def test_arcs_against_boxes_match_sampling():
-    from shovel.planning.turning3d import Arcs, arcs_enter_boxes_3d
+    from shovel.planning.coarse.turning3d import Arcs, arcs_enter_boxes_3d
 
     rng = np.random.default_rng(5)
     m = 400
@@ -471,7 +471,7 @@ def test_arcs_against_boxes_match_sampling():
 
 
 def test_elliptic_arc_lengths_match_integration():
-    from shovel.planning.turning3d import Arcs, ellipse_arc_lengths
+    from shovel.planning.coarse.turning3d import Arcs, ellipse_arc_lengths
 
     rng = np.random.default_rng(2)
     m = 50

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from shovel.config import CONFIG_DIR
+from shovel.config.rig import load_config
 from shovel.daemon.cli import main
-from shovel.daemon.config import load_config
-from shovel.planning.field import load_field, points_in_obstacles
-from shovel.planning.sim import SimOptions, simulate
+from shovel.planning.coarse.field import load_field, points_in_obstacles
+from shovel.planning.study.sim import SimOptions, simulate
 
 RIG3D = CONFIG_DIR / "rig3d.toml"
 

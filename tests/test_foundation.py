@@ -5,10 +5,15 @@ import json
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
-from shovel.planning.errors import InvalidField, OutOfBounds, StartInObstacle
-from shovel.planning.field import check_endpoints, load_field, parse_field, points_in_obstacles
-from shovel.planning.models import default_models_path, load_models
+from shovel.config.errors import InvalidField, OutOfBounds, StartInObstacle
+from shovel.config.rig import load_config
+from shovel.planning.coarse.field import (
+    check_endpoints,
+    load_field,
+    parse_field,
+    points_in_obstacles,
+)
+from shovel.planning.control.models import default_models_path, load_models
 
 
 def test_field_rejects_min_above_max_naming_obstacle():

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rig_watch import FIELD, UNRELATED_MISSES, Recorder, log_records
 
-from shovel.daemon.config import load_config
+from shovel.config.rig import load_config
 from shovel.daemon.spawn import DaemonProcess
 
 CFG = load_config()

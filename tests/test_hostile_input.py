@@ -20,9 +20,9 @@ from hostile import fields_like, hostile_numbers, json_values
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shovel.daemon.config import load_config, parse_config
-from shovel.planning.errors import ShovelError
-from shovel.planning.field import MAX_COORDINATE, Field, load_field, parse_field
+from shovel.config.errors import ShovelError
+from shovel.config.rig import load_config, parse_config
+from shovel.planning.coarse.field import MAX_COORDINATE, Field, load_field, parse_field
 
 #: a reason must stay readable however big the input was
 MAX_REASON = 1000

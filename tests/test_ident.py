@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from shovel.config.errors import IdentAborted, IdentRefused, InvalidConfig, InvalidRecord
+from shovel.config.rig import load_config
 from shovel.daemon import cli
-from shovel.daemon.config import load_config
 from shovel.drivers.registry import make_driver
-from shovel.ident.errors import IdentAborted, IdentRefused, InvalidRecord
 from shovel.ident.experiment import (
     MEASURE,
     PIDController,
@@ -30,8 +30,7 @@ from shovel.ident.experiment import (
 from shovel.ident.fit import fit_frf, step_response
 from shovel.ident.frf import FrequencyResponse, record_frf
 from shovel.ident.pipeline import identify, write_model_file
-from shovel.planning.errors import InvalidConfig
-from shovel.planning.models import load_models
+from shovel.planning.control.models import load_models
 
 CFG = load_config()
 TRUE = load_models(CFG.models_path)
@@ -372,7 +371,7 @@ def test_measurement_uses_only_the_measure_phase(records):
 def test_bad_ident_config(tmp_path, ident_tbl, match):
     import tomllib
 
-    from shovel.daemon.config import parse_config
+    from shovel.config.rig import parse_config
 
     data = tomllib.loads(CFG.path.read_text())
     data["ident"] = ident_tbl

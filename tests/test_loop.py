@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
+from shovel.config.rig import load_config
 from shovel.daemon.lifecycle import Lifecycle, Mode
 from shovel.daemon.loop import ControlLoop, Scheduler
 from shovel.drivers.loopback import LoopbackDriver

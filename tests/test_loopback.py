@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
+from shovel.config.errors import InvalidConfig
+from shovel.config.rig import load_config
 from shovel.drivers.base import Reading
-from shovel.drivers.loopback import LoopbackDriver, LoopbackPlant
+from shovel.drivers.loopback import LoopbackDriver
 from shovel.drivers.registry import DRIVERS, driver_class, make_driver
-from shovel.planning.errors import InvalidConfig
-from shovel.planning.models import load_models
+from shovel.planning.control.models import load_models
+from shovel.planning.control.plant import LoopbackPlant
 
 
 @pytest.fixture(scope="module")

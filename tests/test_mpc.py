@@ -3,16 +3,16 @@
 import numpy as np
 import pytest
 
-from shovel.daemon.config import load_config
-from shovel.drivers.loopback import LoopbackPlant
-from shovel.planning.controller import PlaneController
-from shovel.planning.corridor import route_corridors
-from shovel.planning.errors import InvalidConfig
-from shovel.planning.estimator import KalmanFilter
-from shovel.planning.field import parse_field
-from shovel.planning.models import load_models
-from shovel.planning.mpc import WEIGHT_PRESETS, horizon_weights, parse_weights
-from shovel.planning.reduction import reduce_model
+from shovel.config.errors import InvalidConfig
+from shovel.config.rig import load_config
+from shovel.planning.coarse.field import parse_field
+from shovel.planning.control.controller import PlaneController
+from shovel.planning.control.corridor import route_corridors
+from shovel.planning.control.estimator import KalmanFilter
+from shovel.planning.control.models import load_models
+from shovel.planning.control.mpc import WEIGHT_PRESETS, horizon_weights, parse_weights
+from shovel.planning.control.plant import LoopbackPlant
+from shovel.planning.control.reduction import reduce_model
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_corridor_contains_leg_and_excludes_obstacles():
     fld = parse_field({"obstacles": [{"min": list(a), "max": list(b)}
                                      for a, b in zip(*boxes, strict=True)]})
     # legs that are clear of every box: sample random segments, keep the clear ones
-    from shovel.planning.field import points_in_obstacles
+    from shovel.planning.coarse.field import points_in_obstacles
     legs = []
     while len(legs) < 15:
         p, q = rng.uniform(0, 100, size=(2, 2))

@@ -6,17 +6,17 @@ import math
 import numpy as np
 import pytest
 
-from shovel.planning.errors import (
+from shovel.config.errors import (
     GoalInObstacle,
     InvalidField,
     NoPath,
     OutOfBounds,
     StartInObstacle,
 )
-from shovel.planning.field import load_field, parse_field
-from shovel.planning.planner import plan, polyline_length
-from shovel.planning.search import dijkstra
-from shovel.planning.visibility import (
+from shovel.planning.coarse.field import load_field, parse_field
+from shovel.planning.coarse.planner import plan, polyline_length
+from shovel.planning.coarse.search import dijkstra
+from shovel.planning.coarse.visibility import (
     VisibilityGraph,
     direction_blocked,
     find_seams,
@@ -285,7 +285,7 @@ def test_pruning_an_extension_that_runs_along_a_seam():
 
 
 def test_silhouette_is_the_angular_interval_of_the_box():
-    from shovel.planning.visibility import _silhouette, pseudo_angle
+    from shovel.planning.coarse.visibility import _silhouette, pseudo_angle
 
     rng = np.random.default_rng(1)
     lo = np.round(rng.uniform(-6, 6, (4000, 2)))    # integers: many level/touching cases

@@ -17,10 +17,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from shovel.planning.errors import NoPath
-from shovel.planning.field import parse_field
-from shovel.planning.planner import plan, polyline_length
-from shovel.planning.visibility import segments_clear, visibility_graph
+from shovel.config.errors import NoPath
+from shovel.planning.coarse.field import parse_field
+from shovel.planning.coarse.planner import plan, polyline_length
+from shovel.planning.coarse.visibility import segments_clear, visibility_graph
 
 DELTA = 1e-6   # far below the grid's resolution (1/2) squared over the field size
 
@@ -244,7 +244,7 @@ def test_angular_index_agrees_with_the_plain_segment_test(seed, aligned):
 def test_margin_plans_around_the_grown_boxes(case, margin):
     """--margin (§6, fig. 6.1): the route is the reference's on the grown boxes, or the
     typed error when the grown boxes swallow an end or close every way."""
-    from shovel.planning.errors import GoalInObstacle, StartInObstacle
+    from shovel.config.errors import GoalInObstacle, StartInObstacle
 
     field, boxes, bounds, start, goal = case
     grown = [((x0 - margin, y0 - margin), (x1 + margin, y1 + margin))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from shovel.planning.errors import InvalidConfig
-from shovel.planning.reference import (
+from shovel.config.errors import InvalidConfig
+from shovel.planning.control.reference import (
     cumulative_steps,
     horizon_corners,
     reference_points,

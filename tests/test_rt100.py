@@ -6,12 +6,11 @@ import tomllib
 import pytest
 from rt100_board_sim import RT100BoardSim
 
-from shovel.daemon.config import default_config_path, load_config, parse_config
+from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
+from shovel.config.rig import default_config_path, load_config, parse_config
 from shovel.drivers import rt100_protocol as proto
-from shovel.drivers.base import LinkLost, ProtocolError
 from shovel.drivers.registry import make_driver
 from shovel.drivers.rt100_serial import RT100SerialDriver
-from shovel.planning.errors import InvalidConfig
 
 SHOULDER, Z = proto.CONTROLLERS["shoulder"], proto.CONTROLLERS["z"]
 

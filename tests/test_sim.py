@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from shovel.config import CONFIG_DIR
+from shovel.config.rig import load_config
 from shovel.daemon.cli import main
-from shovel.daemon.config import load_config
-from shovel.planning.field import load_field
-from shovel.planning.models import load_models
-from shovel.planning.sim import SimOptions, simulate
+from shovel.planning.coarse.field import load_field
+from shovel.planning.control.models import load_models
+from shovel.planning.study.sim import SimOptions, simulate
 
 
 @pytest.fixture(scope="module")
@@ -106,9 +106,9 @@ def test_turning_route_is_followed_along_its_arcs(cfg, models):
     """With a turning radius the controller follows the smooth route (§4.3), not the
     corner polyline: its reference route is the sampled arcs, and the plant stays near
     them and out of the obstacles."""
-    from shovel.planning.controller import PlaneController
-    from shovel.planning.planner import plan
-    from shovel.planning.turning import sample_route
+    from shovel.planning.coarse.planner import plan
+    from shovel.planning.coarse.turning import sample_route
+    from shovel.planning.control.controller import PlaneController
 
     fld = load_field("narrow-passage")
     p = plan(fld, radius=1.0)

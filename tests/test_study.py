@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from shovel.daemon.cli import main
-from shovel.planning import study
+from shovel.planning.study import study
 
 
 def _pairs(cases, *attrs):
@@ -187,8 +187,8 @@ def test_fields_are_moved_into_the_rigs_travel_only_when_outside():
 
     import numpy as np
 
-    from shovel.daemon.config import load_config
-    from shovel.planning.field import load_field
+    from shovel.config.rig import load_config
+    from shovel.planning.coarse.field import load_field
 
     cfg = load_config()
     con = load_field("constrained")

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from shovel.config.rig import default_config_path
 from shovel.daemon.cli import main
-from shovel.daemon.config import default_config_path
-from shovel.planning.field import load_field, points_in_obstacles
-from shovel.planning.turning import segment_lengths
+from shovel.planning.coarse.field import load_field, points_in_obstacles
+from shovel.planning.coarse.turning import segment_lengths
 
 
 def run_json(capsys, *argv):
@@ -92,7 +92,7 @@ def test_plot_draws_the_smooth_route(tmp_path, capsys):
 
 
 def test_plane_axis_limits_of_the_default_rig():
-    from shovel.daemon.config import load_config
-    from shovel.planning.turning import plane_axis_limits
+    from shovel.config.rig import load_config
+    from shovel.planning.coarse.turning import plane_axis_limits
 
     assert plane_axis_limits(load_config()) == (2.5, 10.0, 20.0, 60.0)   # shoulder, z

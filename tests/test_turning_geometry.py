@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from shovel.planning.errors import InvalidConfig
-from shovel.planning.turning import (
+from shovel.config.errors import InvalidConfig
+from shovel.planning.coarse.turning import (
     QUADRANTS,
     arc_lengths,
     arcs_enter_boxes,

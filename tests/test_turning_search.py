@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from shovel.planning.errors import NoPath
-from shovel.planning.field import load_field, parse_field, points_in_obstacles
-from shovel.planning.planner import plan
-from shovel.planning.turning import (
+from shovel.config.errors import NoPath
+from shovel.planning.coarse.field import load_field, parse_field, points_in_obstacles
+from shovel.planning.coarse.planner import plan
+from shovel.planning.coarse.turning import (
     route_enters_obstacles,
     sample_route,
     segment_lengths,

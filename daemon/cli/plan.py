@@ -1,0 +1,193 @@
+"""``shovel plan FIELD``: the shortest collision-free route through an obstacle field.
+
+Report §4.1-4.2 and §4.6. FIELD is a path or the name of a file in ``config/fields/``.
+With ``--json`` success prints ``{"ok": true, "length", "waypoints", "nodes", "edges",
+"edges_pruned", ...}``; a failure ``{"ok": false, "error", "message"}`` and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "plan", help="plan the shortest collision-free route through an obstacle field",
+        description="Plan the shortest collision-free route (visibility graph + Dijkstra, "
+                    "report §4.1-4.2). FIELD is a JSON field file or the name of one in "
+                    "config/fields/ (e.g. narrow-passage).")
+    p.add_argument("field", metavar="FIELD", help="field file, or a name in config/fields/")
+    p.add_argument("--start", nargs="+", type=float, metavar="X",
+                   help="start point X Y (X Y Z in a 3D field; default: the field's own)")
+    p.add_argument("--goal", nargs="+", type=float, metavar="X",
+                   help="goal point X Y (X Y Z in a 3D field; default: the field's own)")
+    p.add_argument("--margin", type=float, default=0.0, metavar="M",
+                   help="grow every obstacle by M on each side (report §6, fig. 6.1)")
+    p.add_argument("--radius", type=float, default=0.0, metavar="R",
+                   help="minimum turning radius (report §4.3-4.4); 0: straight lines")
+    p.add_argument("--turn", choices=("circle", "ellipse"), default="circle",
+                   help="turning circle of --radius, or the turning ellipse of the axis "
+                        "limits (report §4.5)")
+    p.add_argument("--axis-limits", nargs="+", type=float, metavar="V",
+                   help="VX AX VY AY: max velocity and acceleration of the two plane axes "
+                        "for --turn ellipse (VX AX VY AY VZ AZ in a 3D field; default: the "
+                        "rig configuration's)")
+    p.add_argument("--config", help="rig configuration for the axis limits "
+                                    "(default config/rig.toml; config/rig3d.toml for a 3D "
+                                    "field)")
+    p.add_argument("--sample", type=float, metavar="DS",
+                   help="also give the smooth route sampled every DS of arc length "
+                        "(JSON 'samples')")
+    p.add_argument("--edge-spacing", type=float, default=None, metavar="H",
+                   help="3D fields: points every H along the box edges (default: each edge "
+                        "in 4 pieces; inf: corners only); a shortest route with k bends on "
+                        "edges is over-estimated by at most k*H (docs/field3d.md)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="OUT.png",
+                   help="draw the field, the graph before/after pruning and the route")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from shovel.config.errors import InvalidField, PlanningError
+    from shovel.daemon.jsonio import dumps
+    from shovel.planning.coarse.field import load_field
+    from shovel.planning.coarse.planner import plan
+    from shovel.planning.coarse.turning import sample_route
+
+    field = load_field(args.field)
+    limits = _turning_args(args, field.dim)
+    try:
+        result = plan(field, start=args.start, goal=args.goal, margin=args.margin,
+                      radius=args.radius, turn=args.turn, axis_limits=limits,
+                      keep_unpruned=bool(args.plot) and field.dim == 2,
+                      edge_spacing=args.edge_spacing)
+    except PlanningError as e:
+        # a picture of why (e.g. fig. 4.7, the start inside a block) when asked for one
+        if args.plot and not isinstance(e, InvalidField):
+            _plot_failure(field, args, e)
+        raise
+    picture = None
+    if args.plot:
+        picture = _plot(result, field, args.plot)
+    if field.dim == 3:
+        from shovel.planning.coarse.turning3d import sample_route_3d as sample_route
+    samples = None if args.sample is None else sample_route(result.segments, args.sample)
+    if args.json:
+        out = result.to_json()
+        if samples is not None:
+            out["samples"] = samples
+        if picture is not None:
+            out["plot"] = str(picture)
+        print(dumps(out))
+    else:
+        print(summary(result))
+        if samples is not None:
+            print(f"  {len(samples)} samples every {args.sample:g} (all of them with --json)")
+        if picture is not None:
+            print(f"picture: {picture}")
+    return 0
+
+
+def _turning_args(args: argparse.Namespace, dim: int = 2):  # noqa: ANN202
+    """Check the turning options; the ellipse's axis limits (from the config if not
+    given as --axis-limits)."""
+    import math
+
+    from shovel.config.errors import InvalidConfig
+
+    if args.sample is not None and not (math.isfinite(args.sample) and args.sample > 0):
+        raise InvalidConfig(f"--sample must be a finite number > 0, got {args.sample:g}")
+    if args.turn == "circle":
+        if args.axis_limits is not None:
+            raise InvalidConfig("--axis-limits sets the turning ellipse: use it with "
+                                "--turn ellipse")
+        return None
+    if args.radius:
+        raise InvalidConfig("--turn ellipse takes its size from the axis limits, not "
+                            "--radius")
+    if args.axis_limits is not None:
+        return args.axis_limits
+    from shovel.config.rig import load_config
+    from shovel.planning.coarse.turning import plane_axis_limits
+
+    if dim == 3:  # the three-axis rig (docs/field3d.md)
+        from shovel.planning.coarse.turning3d import space_axis_limits
+
+        return space_axis_limits(load_config(args.config or _rig3d_path()))
+    return plane_axis_limits(load_config(args.config))
+
+
+def _rig3d_path():  # noqa: ANN202
+    from shovel.config import CONFIG_DIR
+
+    return CONFIG_DIR / "rig3d.toml"
+
+
+def summary(result) -> str:  # noqa: ANN001 - a planner.Plan; kept import-free
+    """A short human summary of a plan."""
+    w = result.waypoints
+    pts = " -> ".join("(" + ", ".join(f"{v:g}" for v in p) + ")" for p in w)
+    f = result.field
+    grown = f", obstacles grown by {f.margin:g}" if f.margin else ""
+    return (f"{f.name}: route of length {result.length:.6g} through {len(w) - 2} corner(s)"
+            f"{grown}\n  {pts}\n  graph: {result.nodes} nodes, {result.edges} edges, "
+            f"{result.edges_pruned} pruned" + _turning_summary(result)
+            + (f"\n  3D: {result.edge_spacing_rule}; {result.bends_on_edges} bend(s) inside "
+               f"edges" if getattr(result, "edge_spacing_rule", "") else ""))
+
+
+def _turning_summary(result) -> str:  # noqa: ANN001
+    if getattr(result, "turning", None) is None:
+        return ""
+    arcs = sum(s["type"] != "line" for s in result.segments)
+    return (f"\n  smooth route with the {result.turning.shape.describe()}: length "
+            f"{result.smooth_length:.6g}, {arcs} arcs")
+
+
+def _plot(result, field, out: str):  # noqa: ANN001, ANN202
+    from shovel.config.errors import OutputError
+    from shovel.planning.coarse.plot import plot_plan
+
+    try:
+        if result.field.dim == 3:
+            from shovel.planning.coarse.plot3d import plot_plan_3d
+
+            return plot_plan_3d(result, out, units=_plane_units(3), original=field)
+        return plot_plan(result, out, units=_plane_units(), original=field)
+    except OSError as e:
+        raise OutputError(f"cannot write the plot {out}: {e.strerror or e}") from None
+
+
+def _plot_failure(field, args: argparse.Namespace, error: Exception) -> None:  # noqa: ANN001
+    from shovel.planning.coarse.plot import plot_field
+    from shovel.planning.coarse.plot3d import plot_field_3d
+
+    try:
+        grown = field.grown(args.margin).with_endpoints(args.start, args.goal)
+        draw = plot_field_3d if field.dim == 3 else plot_field
+        draw(grown, args.plot, title=f"{field.name}: {error.code}",  # type: ignore
+             units=_plane_units(field.dim))
+        print(f"shovel plan: picture of the failure: {args.plot}", file=sys.stderr)
+    except Exception:  # the failure itself is what the user must see, not the plot's
+        pass
+
+
+def _plane_units(dim: int = 2) -> tuple[str, ...] | None:
+    """Axis labels from the default rig's plane (e.g. 'shoulder [deg]', 'z [mm]'); for a
+    3D field from the three-axis rig, config/rig3d.toml (docs/field3d.md)."""
+    from shovel.config.errors import ShovelError
+    from shovel.config.rig import load_config
+
+    try:
+        if dim == 3:
+            cfg = load_config(_rig3d_path())
+            return tuple(f"{a} [{cfg.axes[a].units}]" for a in cfg.plane[:3])
+        cfg = load_config()
+        return tuple(f"{a} [{cfg.axes[a].units}]" for a in cfg.plane[:2])  # type: ignore
+    except (ShovelError, OSError, KeyError):  # cosmetic: never fail a plot on the config
+        print("shovel plan: note: rig config not readable, plot axes unlabelled",
+              file=sys.stderr)
+        return None

@@ -1,0 +1,410 @@
+"""The receding-horizon controller's optimization problem, solved by PIQP (report §5, §7).
+
+Both axes of the planning plane are predicted with their (discrete, augmented) controller
+models over ``Np`` steps with ``Nc <= Np`` free inputs per axis (move blocking: the inputs
+after ``Nc`` repeat the last free one). The states are eliminated (condensed form), so the
+decision vector is small and dense and PIQP's dense solver is used::
+
+    v = [ U (d Nc) | s (<= 5) | t (d Kw) | e (d Nc) | g (d Nc) ]
+          inputs    soft       only for the l1 cost: |tracking| at the Kw steps with
+                    slacks     non-zero weight, |input|, |rate|
+
+(one slack per predicted step up to Np = 5, beyond that one per block of steps, so a long
+horizon does not grow the dense problem by Np slacks)
+
+Predictions, per axis ``a`` with augmented state ``z_a = [x_a; d_a]`` (disturbance)::
+
+    Y_a = F_a z_a + Gamma_a U_a        (F_a, Gamma_a fixed; z_a new every step)
+
+Costs (``e_aj = (y_aj - r_aj) / sigma_a``, errors in steps of travel, ``sigma_a`` the
+axis's distance per step at maximum velocity, so the two axes' units are comparable):
+
+* ``l2`` (default): ``sum_j w_j sum_a e_aj^2 + rho_u sum (u + d)^2 + rho_du sum du^2
+  + rho_s1 sum s + rho_s2 sum s^2``;
+* ``l1``, the report's ``min W . |R - Y(U)|`` (§7.1) as a linear program:
+  ``sum_j w_j sum_a t_aj + rho_u sum e + rho_du sum g + rho_s1 sum s`` with
+  ``-t <= e_aj <= t`` and likewise for the input and its rate.
+
+The input weight acts on ``u + d``, the input that holds the model still given the
+estimated disturbance, so weighting it does not cost offset (§ estimator).
+
+Constraints: input bounds (variable bounds, hard), input-rate bounds (hard, double-sided
+rows), and per predicted step ``j`` the corridor rows ``a_jk . y_j - s_j <= b_jk`` (soft:
+obstacles, field bounds and axis end-stops), so the problem is always feasible.
+
+What is fixed and what is updated: ``P``, the rate rows of ``G`` and the variable bounds
+are built once per problem shape; every step updates ``c``, ``h_l``, ``h_u``; the corridor
+rows of ``G`` (``a_jk Gamma_a[j]``) are recomputed, by one ``einsum``, only when the
+corridor in force at some predicted step changes (a new leg). PIQP is set up once and
+``update()``-d with these arrays (same shapes: allocation free).
+
+Weights over the horizon (§7.4): the report writes them last prediction first,
+``[w(y_k+6) ... w(y_k+2)]`` for ``Np = 5``, so ``W1 = [1 0 0 0 1e-5]`` puts weight 1 on
+the *last* prediction and ``1e-5`` on the *first*. The presets are defined for any
+``Np`` by the same rule (element ``i`` of the report's order weighs prediction
+``Np - i``); a user vector is given in the report's order and must have ``Np`` elements.
+The report's predictions start at ``k+2`` (its Matlab solve took a step, so the input
+applied at ``k+1``); here the solve takes well under a millisecond and the input applies
+at once, so the predictions are ``y_k+1 .. y_k+Np``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from shovel.config.errors import InvalidConfig
+
+E = math.e
+#: the report's weight functions (§7.4) as a rule for element i = 0..Np-1, last prediction
+#: first
+WEIGHT_PRESETS = {
+    "W1": lambda i, n: 1.0 if i == 0 else (1e-5 if i == n - 1 else 0.0),
+    "W2": lambda i, n: 3.0 ** -(i + 1),
+    "W3": lambda i, n: E ** -(i + 1),
+    "W4": lambda i, n: 2.0 ** -(i + 1),
+    "W5": lambda i, n: 1.5 ** -(i + 1),
+    "W6": lambda i, n: 1.0,
+    "W7": lambda i, n: 1.0 / (i + 1),
+    "W8": lambda i, n: 1.0 if i in (0, n - 1) else 0.0,
+}
+COSTS = ("l1", "l2")
+#: soft-constraint slack variables at most (one per step for Np <= 5, else per block)
+SLACK_BLOCKS = 5
+
+
+def horizon_weights(spec: str | list[float] | np.ndarray, horizon: int) -> np.ndarray:
+    """Weights of the predictions ``y_k+1 .. y_k+Np`` (time order) from a preset or vector.
+
+    ``spec`` is a preset name ``W1`` .. ``W8`` or a vector in the report's order (last
+    prediction first) of length ``horizon``; see the module docstring (§7.4).
+    """
+    if isinstance(spec, str):
+        key = spec.strip().upper()
+        if key not in WEIGHT_PRESETS:
+            raise InvalidConfig(f"weights: unknown preset {spec!r} (W1 .. W8 or a vector)")
+        report_order = np.array([WEIGHT_PRESETS[key](i, horizon) for i in range(horizon)])
+    else:
+        try:
+            report_order = np.asarray(spec, dtype=float).ravel()
+        except (TypeError, ValueError):
+            raise InvalidConfig(f"weights: {spec!r} is not a preset or a vector") from None
+        if report_order.size != horizon:
+            raise InvalidConfig(f"weights: a vector needs Np = {horizon} elements (last "
+                                f"prediction first), got {report_order.size}")
+    if not np.all(np.isfinite(report_order)) or np.any(report_order < 0) or \
+            not np.any(report_order > 0):
+        raise InvalidConfig("weights must be finite, >= 0 and not all zero")
+    return report_order[::-1].copy()
+
+
+def parse_weights(text: str) -> str | list[float]:
+    """A ``--weights`` argument: a preset name or a comma/space separated vector."""
+    t = text.strip()
+    if t.upper() in WEIGHT_PRESETS:
+        return t.upper()
+    try:
+        return [float(v) for v in t.replace(",", " ").split()]
+    except ValueError:
+        raise InvalidConfig(f"weights: {text!r} is neither W1 .. W8 nor a list of "
+                            f"numbers") from None
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """Shape and tuning of the problem (defaults: App. C, Np = Nc = 5, W1, l2)."""
+
+    horizon: int = 5
+    control_horizon: int = 5
+    weights: str | tuple[float, ...] = "W1"
+    cost: str = "l2"
+    input_weight: float = 1e-3
+    rate_weight: float = 1e-2
+    slack_weight: float = 1e5       # linear (exact-penalty) weight per unit of violation
+    slack_quadratic: float = 1e4
+    corridor_rows: int = 8 + 4      # rows per predicted step (obstacles + walls)
+    max_iter: int = 60
+    eps_abs: float = 1e-7
+    eps_rel: float = 1e-7
+
+    def check(self) -> None:
+        if not isinstance(self.horizon, int) or not 1 <= self.horizon <= 500:
+            raise InvalidConfig(f"mpc: horizon must be an integer in 1 .. 500, got "
+                                f"{self.horizon!r}")
+        if not isinstance(self.control_horizon, int) or \
+                not 1 <= self.control_horizon <= self.horizon:
+            raise InvalidConfig(f"mpc: control_horizon must be an integer in 1 .. horizon "
+                                f"({self.horizon}), got {self.control_horizon!r}")
+        if self.cost not in COSTS:
+            raise InvalidConfig(f"mpc: cost must be 'l1' or 'l2', got {self.cost!r}")
+        for k in ("input_weight", "rate_weight", "slack_weight", "slack_quadratic",
+                  "eps_abs", "eps_rel"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
+                    not math.isfinite(v) or v < 0:
+                raise InvalidConfig(f"mpc: {k} must be a number >= 0, got {v!r}")
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise InvalidConfig(f"mpc: max_iter must be an integer >= 1, got "
+                                f"{self.max_iter!r}")
+        horizon_weights(self.weights if isinstance(self.weights, str) else
+                        list(self.weights), self.horizon)
+
+
+@dataclass
+class MPCSolution:
+    """One solve: the first input per axis, the whole sequence and how it went."""
+
+    u: np.ndarray                # (d,) inputs to apply now
+    sequence: np.ndarray         # (Nc, d) the free inputs
+    status: str                  # "solved" or PIQP's status name on failure
+    ok: bool
+    slack: float                 # largest soft-constraint violation (plane units)
+    iterations: int
+    solve_ms: float              # PIQP solve() alone
+    update_ms: float             # building the vectors and update()
+    predicted: np.ndarray        # (Np, d) predicted outputs
+
+
+def prediction_matrices(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray, horizon: int,
+                        control_horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """``F`` (Np, nz) and ``Gamma`` (Np, Nc) with ``Y = F z + Gamma U`` (move blocking)."""
+    nz = Az.shape[0]
+    F = np.empty((horizon, nz))
+    impulse = np.empty(horizon)            # C A^(j-1) B, j = 1..Np
+    Ak = np.eye(nz)
+    for j in range(horizon):
+        impulse[j] = float((Cz @ Ak @ Bz)[0, 0])
+        Ak = Az @ Ak
+        F[j] = (Cz @ Ak)[0]
+    full = np.zeros((horizon, horizon))    # y_j from u_i, i < j
+    for j in range(horizon):
+        full[j, : j + 1] = impulse[j::-1]
+    block = np.zeros((horizon, control_horizon))
+    block[np.arange(horizon), np.minimum(np.arange(horizon), control_horizon - 1)] = 1.0
+    return F, full @ block
+
+
+class PlaneMPC:
+    """The condensed MPC QP of the plane axes, set up once and updated every step.
+
+    Parameters
+    ----------
+    filters_models
+        Per plane axis the augmented discrete model ``(Az, Bz, Cz)`` of the estimator
+        (outputs in plane units).
+    settings
+        :class:`MPCSettings`.
+    sigma
+        ``(d,)`` distance per step at maximum velocity per axis (error normalization).
+    u_min, u_max, rate_max
+        ``(d,)`` input bounds and the largest input change per step.
+    """
+
+    def __init__(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 settings: MPCSettings, sigma: np.ndarray, u_min: np.ndarray,
+                 u_max: np.ndarray, rate_max: np.ndarray) -> None:
+        import piqp
+
+        settings.check()
+        self.settings = s = settings
+        self.d = d = len(augmented)
+        self.Np, self.Nc = Np, Nc = s.horizon, s.control_horizon
+        self.R = R = s.corridor_rows
+        self.l1 = s.cost == "l1"
+        self.sigma = np.asarray(sigma, dtype=float)
+        self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
+        self.rate_max = np.asarray(rate_max, float)
+        w = s.weights if isinstance(s.weights, str) else list(s.weights)
+        self.w = horizon_weights(w, Np)                                   # (Np,) time order
+        mats = [prediction_matrices(Az, Bz, Cz, Np, Nc) for Az, Bz, Cz in augmented]
+        self.F = [m[0] for m in mats]
+        self.Gam = np.stack([m[1] for m in mats])                         # (d, Np, Nc)
+        # blocking multiplicity of each free input over the horizon
+        self.mult = np.bincount(np.minimum(np.arange(Np), Nc - 1), minlength=Nc).astype(float)
+
+        # variable layout
+        # soft-constraint slacks: one per predicted step up to SLACK_BLOCKS, beyond that
+        # one per block of consecutive steps (keeps the dense problem small for long Np)
+        nS = min(Np, SLACK_BLOCKS)
+        self.block = (np.arange(Np) * nS) // Np                            # step -> slack
+        # l1: tracking slacks only where the weight is not zero (W1: 2 of Np steps)
+        self.tracked = np.flatnonzero(self.w > 0)
+        Kw = self.tracked.size
+        nU = d * Nc
+        nT, nE, nG = (d * Kw, d * Nc, d * Nc) if self.l1 else (0, 0, 0)
+        self.iU, self.iS = 0, nU
+        self.iT, self.iE = nU + nS, nU + nS + nT
+        self.iG = self.iE + nE
+        self.n = n = self.iG + nG
+
+        # rows: rate (d Nc, double-sided) | corridor (Np R) | l1 abs rows
+        self.r_rate = 0
+        self.r_corr = d * Nc
+        self.r_abs = self.r_corr + Np * R
+        m = self.r_abs + (2 * (nT + nE + nG) if self.l1 else 0)
+        self.m = m
+        G = np.zeros((m, n))
+        Dm = np.eye(Nc) - np.eye(Nc, k=-1)                                # rate differences
+        for a in range(d):
+            cols = slice(a * Nc, (a + 1) * Nc)
+            G[a * Nc:(a + 1) * Nc, cols] = Dm
+        # corridor rows: slack column fixed, input part filled by set_corridor
+        for j in range(Np):
+            G[self.r_corr + j * R: self.r_corr + (j + 1) * R, self.iS + self.block[j]] = -1.0
+        P = np.zeros((n, n))
+        c0 = np.zeros(n)
+        ws = np.repeat(self.w[None, :], d, axis=0)                        # (d, Np)
+        if self.l1:
+            r = self.r_abs
+            for a in range(d):
+                Ga = self.Gam[a][self.tracked] / self.sigma[a]
+                for sign in (1.0, -1.0):                                  # tracking
+                    G[r:r + Kw, a * Nc:(a + 1) * Nc] = sign * Ga
+                    G[r:r + Kw, self.iT + a * Kw: self.iT + (a + 1) * Kw] = -np.eye(Kw)
+                    r += Kw
+            for base in (self.iE, self.iG):
+                for a in range(d):
+                    blk = np.eye(Nc) if base == self.iE else Dm
+                    for sign in (1.0, -1.0):
+                        G[r:r + Nc, a * Nc:(a + 1) * Nc] = sign * blk
+                        G[r:r + Nc, base + a * Nc: base + (a + 1) * Nc] = -np.eye(Nc)
+                        r += Nc
+            c0[self.iT:self.iT + nT] = ws[:, self.tracked].ravel()
+            c0[self.iE:self.iE + nE] = s.input_weight * np.tile(self.mult, d)
+            c0[self.iG:self.iG + nG] = s.rate_weight
+            c0[self.iS:self.iS + nS] = s.slack_weight
+            P[np.arange(n), np.arange(n)] = 0.0
+        else:
+            for a in range(d):
+                Ga = self.Gam[a] / self.sigma[a]
+                cols = slice(a * Nc, (a + 1) * Nc)
+                P[cols, cols] = 2.0 * (Ga.T * self.w) @ Ga \
+                    + 2.0 * s.input_weight * np.diag(self.mult) \
+                    + 2.0 * s.rate_weight * Dm.T @ Dm
+            P[self.iS:self.iS + nS, self.iS:self.iS + nS] = 2.0 * s.slack_quadratic * np.eye(nS)
+            c0[self.iS:self.iS + nS] = s.slack_weight
+        self.P, self.c0, self.G = P, c0, np.asfortranarray(G)
+        self.Dm = Dm
+        self.h_l = np.full(m, -np.inf)
+        self.h_u = np.zeros(m)
+        self.x_l = np.full(n, 0.0)
+        self.x_u = np.full(n, np.inf)
+        self.x_l[:nU] = np.repeat(self.u_min, Nc)
+        self.x_u[:nU] = np.repeat(self.u_max, Nc)
+        # a first, neutral corridor (no rows binding) so setup has valid data
+        self.h_u[self.r_corr:self.r_abs] = 1e6
+        self._corr_key: tuple | None = None
+        self._normals = np.zeros((Np, R, d))
+        self.solver = piqp.DenseSolver()
+        st = self.solver.settings
+        st.verbose = False
+        st.max_iter = s.max_iter
+        st.eps_abs, st.eps_rel = s.eps_abs, s.eps_rel
+        st.compute_timings = False
+        self._set_rate_bounds(np.zeros(d))
+        self.solver.setup(self.P, self.c0.copy(), None, None, self.G, self.h_l, self.h_u,
+                          self.x_l, self.x_u)
+        self._solved_ok = piqp.PIQP_SOLVED
+
+    def qp_data(self) -> dict[str, np.ndarray]:
+        """The QP of the last :meth:`solve` (``1/2 v'Pv + c'v``, ``h_l <= Gv <= h_u``,
+        ``x_l <= v <= x_u``), for cross-checks against other solvers (``bench/mpc.py``)."""
+        return {"P": self.P.copy(), "c": getattr(self, "_c", self.c0).copy(),
+                "G": np.array(self.G), "h_l": self.h_l.copy(), "h_u": self.h_u.copy(),
+                "x_l": self.x_l.copy(), "x_u": self.x_u.copy()}
+
+    # -- per-step data -------------------------------------------------------------------
+    def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
+        d, Nc = self.d, self.Nc
+        lo = np.repeat(-self.rate_max, Nc)
+        hi = np.repeat(self.rate_max, Nc)
+        first = np.arange(d) * Nc
+        lo[first] += u_prev
+        hi[first] += u_prev
+        self.h_l[:d * Nc], self.h_u[:d * Nc] = lo, hi
+
+    def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
+        """Install the corridor normals ``(Np, R, d)`` (rows of ``G``); True if changed.
+
+        ``key`` identifies the corridor assignment (e.g. the leg per step): when it equals
+        the installed one nothing is recomputed.
+        """
+        if key is not None and key == self._corr_key:
+            return False
+        Np, R = self.Np, self.R
+        rows = np.einsum("jka,ajc->jkac", normals, self.Gam).reshape(Np * R, self.d * self.Nc)
+        self.G[self.r_corr:self.r_abs, :self.d * self.Nc] = rows
+        self._normals = normals.copy()
+        self._corr_key = key
+        self._G_dirty = True
+        return True
+
+    def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
+              offsets: np.ndarray) -> MPCSolution:
+        """Update the vectors for this step and solve.
+
+        ``z`` augmented states per axis, ``u_prev`` (d,) the inputs applied over the last
+        step, ``refs`` (Np, d) the reference, ``offsets`` (Np, R) the corridor bounds
+        matching the installed normals.
+        """
+        t0 = time.perf_counter()
+        d, Np, Nc = self.d, self.Np, self.Nc
+        free = np.stack([self.F[a] @ z[a] for a in range(d)], axis=1)        # (Np, d)
+        err = (free - refs) / self.sigma                                   # (Np, d)
+        dist = np.array([float(za[-1]) for za in z])
+        c = self.c0.copy()
+        if self.l1:
+            r, Kw = self.r_abs, self.tracked.size
+            for a in range(d):
+                self.h_u[r:r + Kw] = -err[self.tracked, a]
+                self.h_u[r + Kw:r + 2 * Kw] = err[self.tracked, a]
+                r += 2 * Kw
+            for a in range(d):                                           # |u + dist|
+                self.h_u[r:r + Nc] = -dist[a]
+                self.h_u[r + Nc:r + 2 * Nc] = dist[a]
+                r += 2 * Nc
+            for a in range(d):                                           # |rate|
+                e0 = np.zeros(Nc)
+                e0[0] = u_prev[a]
+                self.h_u[r:r + Nc] = e0
+                self.h_u[r + Nc:r + 2 * Nc] = -e0
+                r += 2 * Nc
+        else:
+            s = self.settings
+            for a in range(d):
+                Ga = self.Gam[a] / self.sigma[a]
+                e0 = np.zeros(Nc)
+                e0[0] = u_prev[a]
+                c[a * Nc:(a + 1) * Nc] = 2.0 * Ga.T @ (self.w * err[:, a]) \
+                    + 2.0 * s.input_weight * self.mult * dist[a] \
+                    - 2.0 * s.rate_weight * self.Dm.T @ e0
+        self._c = c
+        self._set_rate_bounds(u_prev)
+        corr_free = np.einsum("jka,ja->jk", self._normals, free)
+        self.h_u[self.r_corr:self.r_abs] = (offsets - corr_free).ravel()
+        if getattr(self, "_G_dirty", False):
+            self.solver.update(c=c, G=self.G, h_l=self.h_l, h_u=self.h_u)
+            self._G_dirty = False
+        else:
+            self.solver.update(c=c, h_l=self.h_l, h_u=self.h_u)
+        t1 = time.perf_counter()
+        status = self.solver.solve()
+        t2 = time.perf_counter()
+        res = self.solver.result
+        x = np.asarray(res.x)
+        ok = status == self._solved_ok and bool(np.all(np.isfinite(x)))
+        U = x[:d * Nc].reshape(d, Nc).T if ok else np.full((Nc, d), np.nan)
+        if ok:
+            U = np.clip(U, self.u_min, self.u_max)
+            pred = free + np.einsum("ajc,ca->ja", self.Gam, U)
+            slack = float(np.max(x[self.iS:self.iS + self.block[-1] + 1], initial=0.0))
+        else:
+            pred = np.full((Np, d), np.nan)
+            slack = float("nan")
+        return MPCSolution(u=U[0].copy(), sequence=U, status="solved" if ok else
+                           str(status).split(".")[-1].lower(), ok=ok, slack=slack,
+                           iterations=int(res.info.iter), solve_ms=1e3 * (t2 - t1),
+                           update_ms=1e3 * (t1 - t0), predicted=pred)
