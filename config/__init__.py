@@ -1,7 +1,24 @@
-"""The shipped configuration: ``rig.toml``, ``models/``, ``fields/`` (installed as package data)."""
+"""The bottom layer: the rig's typed configuration, the error tree, and the shipped files.
+
+Everything above (planning, drivers, the daemon, ident, the CLI) takes its settings from
+here and raises the errors of :mod:`shovel.config.errors`; nothing here imports them.
+
+* :mod:`~shovel.config.rig`: ``load_config`` → :class:`RigConfig` (axes, plane, limits and
+  every component's settings);
+* :mod:`~shovel.config.errors`: every typed failure, one class per error code;
+* :mod:`~shovel.config.validate`: ``read_toml`` and the value checks every layer uses;
+* the shipped files, installed as package data: ``rig.toml`` (the default, runnable rig),
+  ``rig3d.toml``, ``models/`` (App. D), ``fields/`` (the report's scenarios), ``zenoh/``.
+"""
 
 from pathlib import Path
 
 CONFIG_DIR = Path(__file__).resolve().parent
 FIELDS_DIR = CONFIG_DIR / "fields"
 MODELS_DIR = CONFIG_DIR / "models"
+
+from shovel.config.errors import InvalidConfig, ShovelError  # noqa: E402
+from shovel.config.rig import AxisConfig, RigConfig, default_config_path, load_config  # noqa: E402
+
+__all__ = ["CONFIG_DIR", "FIELDS_DIR", "MODELS_DIR", "AxisConfig", "InvalidConfig",
+           "RigConfig", "ShovelError", "default_config_path", "load_config"]
