@@ -1,35 +1,98 @@
-"""Loading the rig configuration (``config/rig.toml``).
+"""The rig file (``config/rig.toml``): its own tables, and :class:`RigConfig` with them all.
 
-The typed core (rig name, step, plane axes, per-axis ranges and limits, paths) is
-validated here; back-end and subsystem sections (``[driver.*]``, ``[mpc]``, ``[bus]``,
-``[log]``, ...) are kept as plain tables for the module that owns them.
+:func:`load_config` reads the file (and the one it ``extends``); :func:`parse_config`
+reads every table strictly with :func:`~shovel.config.validate.read_table`: the rig's
+own here (``[rig]``, ``[plane]``, ``[axes.NAME]``, ``[models]``, ``[field]``,
+``[limits]``), the components' in :mod:`shovel.config.settings` (``[driver]`` and its
+back ends, ``[daemon]``, ``[log]``, ``[bus]``, ``[mpc]``, ``[ident]``). A key or a table
+that names nothing is refused with its name and the allowed ones.
 Paths in the file are resolved relative to the file's folder, except ``[field] path``,
 which (as in DESIGN.md) is relative to the project folder that holds ``config/``.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from shovel.config.errors import InvalidConfig
-from shovel.config.validate import read_toml, short_repr
+from shovel.config.settings import (
+    BusConfig,
+    DaemonConfig,
+    DriverConfig,
+    IdentSettings,
+    LogConfig,
+    MPCConfig,
+    ident_table,
+)
+from shovel.config.validate import (
+    integer,
+    number,
+    read_table,
+    read_toml,
+    refuse_unknown,
+    setting,
+    short_repr,
+    text,
+)
+
+#: the largest magnitude of a count or a unit conversion in ``[axes.NAME]``
+MAX_AXIS_VALUE = 1e15
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
+class RigTable:
+    """``[rig]``: the rig's name and the loop's step."""
+
+    name: str = setting("rt100", text, forbid="/*?$# \x00", empty=False)
+    """the rig's name in the Zenoh keys (``shovel/NAME/...``), a plain name; rt100"""
+    step: float = setting(0.03, number, lo=0.001, hi=1.0, unit="s")
+    """s, the loop's and the MPC's step (App. C: 0.03)"""
+
+
+def _plane_axes(v: Any, what: str) -> tuple[str, ...]:
+    if not isinstance(v, list | tuple) or len(v) not in (2, 3) or \
+            not all(isinstance(a, str) for a in v) or len(set(v)) != len(v):
+        raise InvalidConfig(f"{what} must name 2 (or 3) distinct axes, got {short_repr(v)}")
+    return tuple(v)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlaneTable:
+    """``[plane]``: the axes that span the planning plane (§4.3), or space (§8)."""
+
+    axes: tuple[str, ...] = setting(("shoulder", "z"), _plane_axes)
+    """2 (or 3) distinct ``[axes.NAME]``; field files are in their engineering units"""
+
+
+@dataclass(frozen=True, kw_only=True)
 class AxisConfig:
+    """``[axes.NAME]``: one axis's encoder range, units and limits (App. B)."""
+
     name: str
-    counts_min: int
-    counts_max: int
-    units: str
-    units_per_count: float
-    max_velocity: float
-    max_acceleration: float
-    #: the reading (counts) at which the engineering value is 0, e.g. the z axis's bottom
-    #: end-stop, so that field coordinates read as height above it
-    zero_counts: float = 0.0
+    """the axis (the table's name)"""
+    counts_min: int = setting(MISSING, integer, lo=-int(MAX_AXIS_VALUE), hi=int(MAX_AXIS_VALUE))
+    """counts at the lower end-stop (required)"""
+    counts_max: int = setting(MISSING, integer, lo=-int(MAX_AXIS_VALUE), hi=int(MAX_AXIS_VALUE))
+    """counts at the upper end-stop, above ``counts_min`` (required)"""
+    units: str = setting("counts", text)
+    """the engineering unit of the field's coordinates on this axis; counts"""
+    units_per_count: float = setting(1.0, number, lo=0.0, lo_open=True, cap=MAX_AXIS_VALUE)
+    """engineering units per count; 1"""
+    max_velocity: float = setting(MISSING, number, lo=0.0, lo_open=True, cap=MAX_AXIS_VALUE)
+    """units/s (required): the turning ellipse (§4.5) and the reference spacing (§7.1)"""
+    max_acceleration: float = setting(MISSING, number, lo=0.0, lo_open=True,
+                                      cap=MAX_AXIS_VALUE)
+    """units/s² (required)"""
+    zero_counts: float = setting(0.0, number, cap=MAX_AXIS_VALUE)
+    """the reading (counts) at which the engineering value is 0, e.g. the z axis's bottom
+    end-stop, so that field coordinates read as height above it; 0"""
+
+    def check(self, where: str) -> None:
+        if not self.counts_min < self.counts_max:
+            raise InvalidConfig(f"{where}: counts_min must be below counts_max")
 
     def to_units(self, counts: float) -> float:
         return (counts - self.zero_counts) * self.units_per_count
@@ -38,22 +101,38 @@ class AxisConfig:
         return value / self.units_per_count + self.zero_counts
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
+class ModelsTable:
+    """``[models]``: the model file (App. D)."""
+
+    path: str = setting("models/rt100.toml", text)
+    """relative to the rig file; models/rt100.toml"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FieldTable:
+    """``[field]``: the field the daemon starts with."""
+
+    path: str | None = setting(None, text)
+    """relative to the folder that holds ``config/`` (or absolute); default no field"""
+
+
+@dataclass(frozen=True, kw_only=True)
 class Limits:
-    """``[limits]``: what the daemon accepts from the bus, refused with a reason beyond.
+    """``[limits]``: what the daemon accepts from the bus, refused with a reason beyond."""
 
-    ``max_request_bytes`` caps a goal, field or command payload before it is decoded;
-    ``max_json_depth`` its nesting (a valid request is at most 5 deep); ``max_obstacles``
-    the obstacles of a field sent inline or named in a request.
-    """
-
-    max_request_bytes: int = 256 * 1024
-    max_json_depth: int = 16
-    max_obstacles: int = 2000
+    max_request_bytes: int = setting(256 * 1024, integer, lo=64, hi=1 << 30)
+    """bytes of a goal, field or command payload, before it is decoded; 262144"""
+    max_json_depth: int = setting(16, integer, lo=2, hi=200)
+    """nesting of that JSON (a valid request is at most 5 deep); 16"""
+    max_obstacles: int = setting(2000, integer, lo=1, hi=1_000_000)
+    """obstacles of a field sent inline or named in a request; 2000"""
 
 
 @dataclass(frozen=True)
 class RigConfig:
+    """The whole rig file, typed: the rig's own tables and every component's settings."""
+
     path: Path
     name: str
     step: float
@@ -61,14 +140,20 @@ class RigConfig:
     axes: dict[str, AxisConfig]
     models_path: Path
     field_path: Path | None
-    sections: dict[str, Any] = field(default_factory=dict)
     limits: Limits = field(default_factory=Limits)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    ident: IdentSettings = field(default_factory=IdentSettings)
 
-    def section(self, name: str) -> dict:
-        v = self.sections.get(name, {})
-        if not isinstance(v, dict):
-            raise InvalidConfig(f"{self.path}: [{name}] must be a table")
-        return v
+
+#: the tables of a rig file, each read by its settings class
+TABLES = {"rig": RigTable, "plane": PlaneTable, "axes": None, "models": ModelsTable,
+          "field": FieldTable, "limits": Limits, "driver": DriverConfig,
+          "daemon": DaemonConfig, "log": LogConfig, "bus": BusConfig, "mpc": MPCConfig,
+          "ident": None}
 
 
 def default_config_path() -> Path:
@@ -77,100 +162,32 @@ def default_config_path() -> Path:
     return CONFIG_DIR / "rig.toml"
 
 
-def _num(tbl: dict, key: str, where: str, default: Any = None, positive: bool = False) -> float:
-    v = tbl.get(key, default)
-    if v is None:
-        raise InvalidConfig(f"{where}: missing {key}")
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InvalidConfig(f"{where}: {key} must be a finite number, got {short_repr(v)}")
-    try:
-        f = float(v)
-    except OverflowError:  # an integer beyond the float range
-        raise InvalidConfig(f"{where}: {key} is too large, got {short_repr(v)}") from None
-    if not math.isfinite(f) or abs(f) > 1e15:
-        raise InvalidConfig(f"{where}: {key} must be a finite number of at most 1e15, "
-                            f"got {short_repr(v)}")
-    if positive and not f > 0:
-        raise InvalidConfig(f"{where}: {key} must be > 0, got {short_repr(v)}")
-    return f
-
-
-def _limits(tbl: Any, where: str) -> Limits:
-    if not isinstance(tbl, dict):
-        raise InvalidConfig(f"{where}: [limits] must be a table")
-    d = Limits()
-    ranges = {"max_request_bytes": (64, 1 << 30), "max_json_depth": (2, 200),
-              "max_obstacles": (1, 1_000_000)}
-    out = {}
-    for key, (lo, hi) in ranges.items():
-        v = tbl.get(key, getattr(d, key))
-        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-            raise InvalidConfig(f"{where}: [limits] {key} must be an integer in {lo} .. {hi}, "
-                                f"got {short_repr(v)}")
-        out[key] = v
-    unknown = sorted(str(k) for k in tbl if k not in ranges)
-    if unknown:
-        raise InvalidConfig(f"{where}: [limits] unknown key(s) {short_repr(', '.join(unknown))}; "
-                            f"allowed: {', '.join(ranges)}")
-    return Limits(**out)
+def _axes(tbl: Any, where: str) -> dict[str, AxisConfig]:
+    if not isinstance(tbl, Mapping) or not tbl:
+        raise InvalidConfig(f"{where}: needs [axes.NAME] tables")
+    return {str(ax): read_table(AxisConfig, t, f"{where}: [axes.{ax}]", name=str(ax))
+            for ax, t in tbl.items()}
 
 
 def parse_config(data: dict, path: Path) -> RigConfig:
+    """The rig configuration from the decoded file ``data`` (read from ``path``)."""
     where = str(path)
-    rig = data.get("rig", {})
-    if not isinstance(rig, dict):
-        raise InvalidConfig(f"{where}: [rig] must be a table")
-    name = rig.get("name", "rt100")
-    if not isinstance(name, str) or not name or any(c in name for c in "/*?$# "):
-        raise InvalidConfig(f"{where}: rig.name must be a plain name (no / * ? $ # or spaces)")
-    step = _num(rig, "step", f"{where}: [rig]", 0.03, positive=True)
-    if not 0.001 <= step <= 1.0:
-        raise InvalidConfig(f"{where}: rig.step {step} s is outside 0.001 .. 1 s")
-    axes_tbl = data.get("axes", {})
-    if not isinstance(axes_tbl, dict) or not axes_tbl:
-        raise InvalidConfig(f"{where}: needs [axes.NAME] tables")
-    axes: dict[str, AxisConfig] = {}
-    for ax, t in axes_tbl.items():
-        w = f"{where}: [axes.{ax}]"
-        if not isinstance(t, dict):
-            raise InvalidConfig(f"{w}: must be a table")
-        lo, hi = _num(t, "counts_min", w), _num(t, "counts_max", w)
-        if not lo < hi:
-            raise InvalidConfig(f"{w}: counts_min must be below counts_max")
-        axes[ax] = AxisConfig(
-            name=ax, counts_min=int(lo), counts_max=int(hi), units=str(t.get("units", "counts")),
-            units_per_count=_num(t, "units_per_count", w, 1.0, positive=True),
-            max_velocity=_num(t, "max_velocity", w, positive=True),
-            max_acceleration=_num(t, "max_acceleration", w, positive=True),
-            zero_counts=_num(t, "zero_counts", w, 0.0))
-    plane_tbl = data.get("plane", {})
-    plane_axes = plane_tbl.get("axes", ["shoulder", "z"]) if isinstance(plane_tbl, dict) else ()
-    plane = tuple(plane_axes) if isinstance(plane_axes, list) else ()
-    if len(plane) not in (2, 3) or not all(isinstance(a, str) for a in plane) \
-            or len(set(plane)) != len(plane):
-        raise InvalidConfig(f"{where}: plane.axes must name 2 (or 3) distinct axes")
+    refuse_unknown(data, list(TABLES), where, "table")
+    t = {k: read_table(cls, data.get(k, {}), f"{where}: [{k}]")
+         for k, cls in TABLES.items() if cls is not None}
+    axes = _axes(data.get("axes", {}), where)
+    plane = t["plane"].axes
     for ax in plane:
         if ax not in axes:
             raise InvalidConfig(f"{where}: plane axis {ax!r} has no [axes.{ax}] table")
-    base = path.parent
-    models = data.get("models", {})
-    mp = models.get("path", "models/rt100.toml") if isinstance(models, dict) else None
-    if not isinstance(mp, str):
-        raise InvalidConfig(f"{where}: models.path must be a string")
-    field_tbl = data.get("field", {})
-    fp = field_tbl.get("path") if isinstance(field_tbl, dict) else None
-    field_path = None
-    if fp is not None:
-        if not isinstance(fp, str) or "\x00" in fp:
-            raise InvalidConfig(f"{where}: field.path must be a string (without NUL)")
-        field_path = _project_path(path, fp)
-    if "\x00" in mp:
-        raise InvalidConfig(f"{where}: models.path holds a NUL character")
-    known = {"rig", "axes", "plane", "models", "field", "limits"}
-    return RigConfig(path=path, name=name, step=step, plane=plane, axes=axes,
-                     models_path=(base / mp).resolve(), field_path=field_path,
-                     sections={k: v for k, v in data.items() if k not in known},
-                     limits=_limits(data.get("limits", {}), where))
+    fp = t["field"].path
+    return RigConfig(path=path, name=t["rig"].name, step=t["rig"].step, plane=plane,
+                     axes=axes, models_path=(path.parent / t["models"].path).resolve(),
+                     field_path=None if fp is None else _project_path(path, fp),
+                     limits=t["limits"], driver=t["driver"], daemon=t["daemon"],
+                     log=t["log"], bus=t["bus"], mpc=t["mpc"],
+                     ident=ident_table(data.get("ident", {}), f"{where}: [ident]",
+                                       tuple(axes)))
 
 
 def _project_path(config_path: Path, p: str) -> Path:

@@ -1,0 +1,563 @@
+"""The components' settings: one frozen dataclass per table of the rig file.
+
+Each field is declared with its default and its check (:func:`~.validate.setting`) and
+documented by the line under it (units, meaning); :func:`~.validate.read_table` reads a
+table into its class, refusing an unknown key. Keyword overrides (the command line,
+``PlaneController(cfg, horizon=3)``, ``make_driver(cfg, clock="stepped")``) go through
+the same reader with ``base=`` the configured settings, so they are checked alike.
+
+========================  =====================  ============================================
+table                     class                  read by
+========================  =====================  ============================================
+``[driver]``              :class:`DriverConfig`  drivers/registry.py, drivers/base.py
+  its safety keys         :class:`SafetyConfig`  drivers/base.py (the shared safety layer)
+``[driver.loopback]``     :class:`LoopbackConfig` drivers/loopback.py
+``[driver.serial]``       :class:`SerialConfig`  drivers/rt100_serial.py
+``[driver.can]``          :class:`CANConfig`     drivers/can_io.py
+``[driver.can.channels]`` :class:`CANChannel`    (one per axis)
+``[daemon]``              :class:`DaemonConfig`  daemon/daemon.py, daemon/cli/ident.py
+``[log]``                 :class:`LogConfig`     daemon/daemon.py (the MCAP logger)
+``[bus]``                 :class:`BusConfig`     daemon/daemon.py (Zenoh)
+``[mpc]``                 :class:`MPCConfig`     planning/control/controller.py, mpc.py
+``[ident]``               :class:`IdentSettings` ident/ (with ``[ident.AXIS]``
+                                                 :class:`AxisGains`)
+========================  =====================  ============================================
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import MISSING, asdict, dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+from shovel.config.errors import InvalidConfig
+from shovel.config.validate import (
+    as_table,
+    boolean,
+    choice,
+    flat,
+    integer,
+    integers,
+    number,
+    numbers,
+    positive,
+    read_table,
+    refuse_unknown,
+    setting,
+    short_repr,
+    strings,
+    sub_where,
+    table,
+    text,
+)
+
+if TYPE_CHECKING:
+    from shovel.config.rig import RigConfig
+
+
+def _mapping(v: Any, what: str, *, value: Any = None) -> dict:
+    """A table of values keyed by name (an axis), each passing ``value`` if given."""
+    if not isinstance(v, Mapping):
+        raise InvalidConfig(f"{what} must be a table, got {short_repr(v)}")
+    return {str(k): (value(x, f"{what}.{k}") if value is not None else x)
+            for k, x in v.items()}
+
+
+# -- [driver] ----------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class SafetyConfig:
+    """The shared safety layer's settings (drivers/base.py, docs/drivers.md).
+
+    Given in ``[driver]`` (every back end), in ``[driver.KIND]`` (one back end, over
+    ``[driver]``) or as a keyword argument of the driver (over both).
+    """
+
+    max_command: float = setting(1.0, number, lo=0.0, lo_open=True, hi=1.0)
+    """|u| clamp (normalized command, (0, 1]); default 1"""
+    soft_margin_counts: float = setting(20.0, positive, allow_zero=True)
+    """counts; a command driving further into an end-stop this close to it is zeroed; 20"""
+    max_age_s: float = setting(0.1, positive, unit="s")
+    """s; a reading older than this is a fault (:class:`StaleReading`); 0.1"""
+    jump_speed_factor: float = setting(3.0, positive, allow_zero=True)
+    """an encoder step beyond ``factor x max_velocity x dt + allowance`` is a fault; 3"""
+    jump_allowance_counts: float = setting(20.0, positive, allow_zero=True)
+    """counts, the allowance of the jump check; 20"""
+    stall_time_s: float = setting(0.5, positive, allow_zero=True, unit="s")
+    """s an axis commanded at ``|u| >= stall_command`` may not move (0: no stall check); 0.5"""
+    stall_command: float = setting(0.25, positive, allow_zero=True)
+    """the |u| from which an axis must move; 0.25"""
+    stall_counts: float = setting(3.0, positive, allow_zero=True)
+    """counts; an axis whose counts span no more than this has not moved; 3"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopbackConfig:
+    """``[driver.loopback]``: the simulated plant (drivers/loopback.py)."""
+
+    clock: str = setting("wall", choice, options=("wall", "stepped"))
+    """``wall``: the plant follows the real time (the daemon); ``stepped``: it advances
+    only in ``advance()`` (simulation, tests); default wall"""
+    seed: int = setting(0, integer, lo=0)
+    """seed of the measurement noise; 0"""
+    noise_counts: float = setting(0.0, positive, allow_zero=True)
+    """counts, std of the measurement noise before quantization; 0"""
+    internal_dt: float = setting(0.001, positive, unit="s")
+    """s, the plant's exact zero-order-hold sub-step; 0.001"""
+    axes: tuple[str, ...] | None = setting(None, strings)
+    """the axes to simulate; default every configured axis, plane axes first"""
+    initial_counts: Mapping[str, float] | None = setting(None, _mapping, value=number)
+    """counts per axis at the start; default the middle of each encoder range"""
+    safety: SafetyConfig = flat(SafetyConfig)
+    """``[driver]``'s safety settings, overridden by any given here"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SerialConfig:
+    """``[driver.serial]``: the RT100's own boards over RS232 (drivers/rt100_serial.py)."""
+
+    port: str | None = setting(None, text)
+    """the serial device or any pyserial URL (``/dev/ttyUSB0``); needed to open"""
+    axes: tuple[str, ...] | None = setting(None, strings)
+    """the axes to drive; default the plane axes"""
+    controllers: Mapping[str, Any] | None = setting(None, _mapping)
+    """``{axis: [board, controller]}`` over the RT100's wiring"""
+    baudrate: int = setting(9600, integer, lo=1)
+    """line speed, baud; the boards' 9600"""
+    timeout_s: float = setting(0.05, positive, unit="s")
+    """s; a reply not here by then: the link is lost; 0.05"""
+    turnaround_s: float = setting(0.002, positive, allow_zero=True, unit="s")
+    """s, the board's assumed reply latency (for the sustained rate only); 0.002"""
+    counts_per_s: Mapping[str, float] | None = setting(None, _mapping, value=number)
+    """counts/s at ``u = 1`` per axis; default from the axis models (App. D)"""
+    max_lead_counts: float | None = setting(None, positive, allow_zero=True)
+    """counts a set point may lead the measured position; default 3 x gain x step"""
+    stop_mode: str = setting("dead", text)
+    """what a stop sends: dead | ramp | free | free_off; dead"""
+    retries: int = setting(1, integer, lo=0)
+    """transactions retried (after flushing the line) on a protocol error; 1"""
+    parameters: Mapping[str, Mapping[str, int]] | None = setting(None, _mapping, value=_mapping)
+    """``{axis: {PARAM: value}}`` written at open (``SPEED``, ``KP``, ...)"""
+    strict_step: bool = setting(True, boolean)
+    """refuse a loop step shorter than the line sustains; true"""
+    step: float | None = setting(None, positive, unit="s")
+    """s, the loop's step (writes come once a step); default ``[rig] step``"""
+    safety: SafetyConfig = flat(SafetyConfig)
+    """``[driver]``'s safety settings, overridden by any given here"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CANChannel:
+    """``[driver.can.channels] AXIS = {...}``: how one axis is wired to the I/O board."""
+
+    encoder: int | None = setting(None, integer, lo=0)
+    """the encoder channel (needed for an axis the default wiring lacks)"""
+    output: str = setting("analog", choice, options=("analog", "pwm"))
+    """``analog``: an amplifier command; ``pwm``: the z amplifier's PWM (App. B)"""
+    command: int = setting(0, integer, lo=0)
+    """the analog command channel (0 .. 3)"""
+    pwm: int = setting(0, integer, lo=0)
+    """the PWM output"""
+    encoder_scale: float = setting(1.0, number)
+    """raw encoder units per count (not 0; App. B)"""
+    encoder_offset: float = setting(0.0, number)
+    """the raw reading at count 0"""
+    sign: float = setting(1.0, number)
+    """< 0: the amplifier's positive drives the counts down"""
+
+
+#: the RT100's wiring on the I/O board (App. B, fig. B.1)
+DEFAULT_CHANNELS: dict[str, CANChannel] = {
+    "elbow": CANChannel(encoder=0, output="analog", command=0),
+    "shoulder": CANChannel(encoder=1, output="analog", command=1),
+    "z": CANChannel(encoder=2, output="pwm", pwm=0),
+}
+
+
+def _channels(v: Any, what: str) -> dict[str, CANChannel]:
+    """The default wiring with each axis's table over it (a partial table keeps the rest)."""
+    given = _mapping(v, what)
+    out = dict(DEFAULT_CHANNELS)
+    for a, t in given.items():
+        out[a] = read_table(CANChannel, t, f"{what}.{a}", base=DEFAULT_CHANNELS.get(a))
+    return out
+
+
+def _channel_name(v: Any, what: str) -> Any:
+    if isinstance(v, str):
+        return v
+    return integer(v, what, lo=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CANConfig:
+    """``[driver.can]``: the I/O board on a CAN bus (drivers/can_io.py, docs/drivers.md)."""
+
+    interface: str = setting("socketcan", text)
+    """any python-can interface (tests: ``virtual``); socketcan"""
+    channel: Any = setting("can0", _channel_name)
+    """the python-can channel; can0"""
+    bitrate: int | None = setting(None, integer, lo=1)
+    """bit/s; default the interface's"""
+    bus_options: Mapping[str, Any] = setting(MISSING, _mapping, factory=dict)
+    """further keyword arguments of ``can.Bus``"""
+    axes: tuple[str, ...] | None = setting(None, strings)
+    """the axes; default every configured axis with a channel"""
+    channels: Mapping[str, CANChannel] = setting(MISSING, _channels,
+                                                 factory=lambda: dict(DEFAULT_CHANNELS))
+    """per axis its :class:`CANChannel`, over the RT100's wiring"""
+    mode: str = setting("sync", choice, options=("sync", "stream"))
+    """``sync``: a sync frame samples every encoder; ``stream``: the board reports alone"""
+    sync_id: int = setting(0x080, integer, lo=0, hi=0x7FF)
+    """the sync frame's ID; 0x080"""
+    encoder_id: int = setting(0x180, integer, lo=0, hi=0x7FF)
+    """the encoder frames' base ID (+ channel); 0x180"""
+    command_id: int = setting(0x200, integer, lo=0, hi=0x7FF)
+    """the amplifier commands' ID (4 x int16); 0x200"""
+    pwm_id: int = setting(0x210, integer, lo=0, hi=0x7FF)
+    """the z PWM frames' base ID (+ output); 0x210"""
+    timeout_s: float = setting(0.02, positive, unit="s")
+    """s; no encoder frames by then: the board is silent; 0.02"""
+    dac_full_scale: int = setting(32767, integer, lo=1, hi=32767)
+    """the command value at u = 1 (+10 V); 32767"""
+    board_sample_hz: float = setting(25000.0, positive, unit="Hz")
+    """Hz, the board's sample rate (the dSPACE's 25 kHz)"""
+    pwm_carrier_hz: float = setting(250.0, positive, unit="Hz")
+    """Hz, the z PWM's carrier; 250 (100 samples a period, 1 % duty steps)"""
+    pwm_min_samples: int = setting(50, integer, lo=2)
+    """carriers with fewer samples a period are refused (App. B: aliasing); 50"""
+    speed_level: int = setting(1, integer, lo=0, hi=1)
+    """the z amplifier's constant speed signal; 1"""
+    max_duty: float = setting(1.0, number, lo=0.0, lo_open=True, hi=1.0)
+    """the PWM duty cycle at |u| = 1, (0, 1]; 1"""
+    safety: SafetyConfig = flat(SafetyConfig)
+    """``[driver]``'s safety settings, overridden by any given here"""
+
+
+#: the back ends that have a table of their own, ``[driver.KIND]``
+DRIVER_TABLES = ("loopback", "serial", "can")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DriverConfig:
+    """``[driver]``: which back end, the safety settings they share, and each one's own."""
+
+    kind: str = setting("loopback", text)
+    """the back end: loopback | serial | can (drivers/registry.py); loopback"""
+    safety: SafetyConfig = flat(SafetyConfig)
+    """the shared safety layer's settings (keys of ``[driver]`` itself)"""
+    loopback: LoopbackConfig = table(LoopbackConfig)
+    """``[driver.loopback]``"""
+    serial: SerialConfig = table(SerialConfig)
+    """``[driver.serial]``"""
+    can: CANConfig = table(CANConfig)
+    """``[driver.can]``"""
+
+    def backend(self, kind: str) -> LoopbackConfig | SerialConfig | CANConfig:
+        """The settings of back end ``kind`` (its table over the shared ones)."""
+        if kind not in DRIVER_TABLES:
+            raise InvalidConfig(f"no settings for driver {kind!r} (one of "
+                                f"{', '.join(DRIVER_TABLES)})")
+        return getattr(self, kind)
+
+
+# -- [daemon], [log], [bus] ----------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class DaemonConfig:
+    """``[daemon]``: the loop and goal handling (daemon/loop.py, docs/daemon.md)."""
+
+    arrival_tolerance: float = setting(0.25, positive, allow_zero=True)
+    """field units; arrived within this of the route's end (for ``settle_time``); 0.25"""
+    settle_time: float = setting(0.3, positive, allow_zero=True, unit="s")
+    """s within ``arrival_tolerance`` before "arrived"; 0.3"""
+    arrived_time: float = setting(1.0, positive, allow_zero=True, unit="s")
+    """s "arrived" lasts before "idle"; 1"""
+    margin: float = setting(0.0, positive, allow_zero=True)
+    """field units, obstacle growth for planning goals (§6); 0"""
+    radius: float = setting(0.0, positive, allow_zero=True)
+    """field units, the default turning radius of goals (§4.3); 0"""
+    turn: str = setting("circle", choice, options=("circle", "ellipse"))
+    """circle | ellipse (§4.5); circle"""
+    planning_timeout: float = setting(10.0, number, lo=0.1, unit="s")
+    """s; a planner running longer is killed and restarted; 10"""
+    max_fallback_cycles: int = setting(10, integer, lo=1)
+    """solver failures in a row before the fault ``solver_failed``; 10"""
+    progress_timeout: float = setting(10.0, positive, allow_zero=True, unit="s")
+    """s a move may not get closer to its goal before ``no_progress`` (0: off); 10"""
+    range_slack_counts: int = setting(200, integer, lo=0)
+    """counts; a reading this far past an end-stop is a fault; 200"""
+    realtime_priority: int = setting(0, integer, lo=0)
+    """SCHED_FIFO priority of the loop thread (0: normal scheduling); 0"""
+    helper_priority: int = setting(0, integer, lo=0)
+    """SCHED_FIFO priority of the logger and bus threads, below the loop's (0: normal); 0"""
+    mlockall: bool = setting(False, boolean)
+    """lock the process's memory; false"""
+    cpus: tuple[int, ...] = setting((), integers, lo=0)
+    """CPU affinity of the loop thread, e.g. [1]; none"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class LogConfig:
+    """``[log]``: the MCAP log (daemon/logger.py)."""
+
+    dir: str = setting("out/logs", text)
+    """the folder of the logs (``shovel run --log-dir`` and ``$LOGS_DIRECTORY`` win)"""
+    chunk_kb: float = setting(64.0, number, lo=1.0)
+    """kB, the MCAP chunk size (uncompressed); 64"""
+    flush_interval: float = setting(0.25, number, lo=0.01, unit="s")
+    """s, the most a killed daemon can lose; 0.25"""
+    rotate_mb: float = setting(512.0, number, lo=1.0)
+    """MB; a new file starts past this size; 512"""
+    queue: int = setting(8192, integer, lo=16)
+    """records the logger's queue holds before dropping; 8192"""
+    compression: str = setting("zstd", choice, options=("zstd", "lz4", "none"))
+    """zstd | lz4 | none; zstd"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusConfig:
+    """``[bus]``: the Zenoh endpoints (daemon/bus.py, docs/security.md)."""
+
+    listen: tuple[str, ...] | None = setting(None, strings, one=True)
+    """endpoints to listen on; default the bus's ``tcp/127.0.0.1:7447``"""
+    connect: tuple[str, ...] = setting((), strings, one=True)
+    """endpoints to connect to; none"""
+    zenoh_config: str | None = setting(None, text)
+    """a Zenoh JSON5 file (TLS, access control); its endpoints replace ``listen``"""
+
+
+# -- [mpc] -----------------------------------------------------------------------------
+
+def _weights(v: Any, what: str) -> str | tuple[float, ...]:
+    """A preset name (``W1`` .. ``W8``, checked with the horizon) or a vector."""
+    if isinstance(v, str):
+        return v
+    try:
+        v = list(v)  # a numpy array from code
+    except TypeError:
+        raise InvalidConfig(f"{what} must be W1 .. W8 or a vector, got {short_repr(v)}") \
+            from None
+    return numbers(v, what, lo=0.0)
+
+
+def _order(v: Any, what: str) -> int | str:
+    return "none" if v == "none" else integer(v, what, lo=1)
+
+
+def _reduction(v: Any, what: str) -> int | str | dict[str, int | str]:
+    if isinstance(v, Mapping):
+        return _mapping(v, what, value=_order)
+    if v != "none" and (isinstance(v, bool) or not isinstance(v, int)):
+        raise InvalidConfig(f"{what} must be an order, a table of orders or 'none', "
+                            f"got {short_repr(v)}")
+    return _order(v, what)
+
+
+def _rate_limit(v: Any, what: str) -> float | str:
+    return "auto" if v == "auto" else positive(v, what)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MPCConfig:
+    """``[mpc]``: the controller and its QP (planning/control, docs/mpc.md).
+
+    The defaults are the report's (App. C: Np = Nc = 5, W1, reference method 2) where it
+    gives one. ``PlaneController(cfg, **overrides)`` applies keyword overrides with
+    :func:`~.validate.read_table` (``base=cfg.mpc``).
+    """
+
+    horizon: int = setting(5, integer, lo=1, hi=500)
+    """prediction horizon Np, steps (App. C: 5)"""
+    control_horizon: int = setting(5, integer, lo=1, hi=500)
+    """control horizon Nc, steps; inputs after Nc repeat (move blocking); never longer
+    than Np unless asked for (App. C: 5)"""
+    weights: str | tuple[float, ...] = setting("W1", _weights)
+    """W1 .. W8 (§7.4) or a vector of Np weights, last prediction first (App. C: W1)"""
+    reference: int = setting(2, integer, lo=1, hi=3)
+    """reference method of §7.1: 1, 2 or 3 (App. C: 2)"""
+    cost: str = setting("l2", choice, options=("l1", "l2"))
+    """l2 (quadratic) | l1 (the report's ``min W . |R - Y|``); l2"""
+    reduction: int | str | Mapping[str, int | str] = setting(2, _reduction)
+    """controller model order per axis (§6 "model"): an order, ``{z = 2, ...}`` or
+    ``"none"`` (the full App. D models); 2"""
+    input_weight: float = setting(1e-3, positive, allow_zero=True)
+    """weight on (u + estimated disturbance); 1e-3"""
+    rate_weight: float = setting(1e-2, positive, allow_zero=True)
+    """weight on the input change per step; 1e-2"""
+    slack_weight: float = setting(1e5, positive, allow_zero=True)
+    """linear (exact-penalty) weight per unit of corridor violation; 1e5"""
+    slack_quadratic: float = setting(1e4, positive, allow_zero=True)
+    """quadratic weight on the violation; 1e4"""
+    corridor_rows: int = setting(8, integer, lo=0)
+    """obstacle half-planes per predicted step (the QP adds the walls); 8"""
+    backoff_counts: float = setting(1.0, positive, allow_zero=True)
+    """counts of corridor tightening beyond half a step's travel (§6, fig. 6.1); 1"""
+    endstop_margin_counts: float = setting(25.0, positive, allow_zero=True)
+    """counts; the walls stay this far inside each encoder end; 25"""
+    rate_limit: float | str = setting(1.0, _rate_limit)
+    """|input change| per step, or ``"auto"`` (from max_acceleration); 1"""
+    input_limit: float = setting(1.0, number, lo=0.0, lo_open=True, hi=1.0)
+    """|u| bound (normalized command, (0, 1]); 1"""
+    max_iter: int = setting(60, integer, lo=1)
+    """PIQP's iteration budget; beyond it the braking fallback; 60"""
+    arrive_tolerance_counts: float = setting(3.0, positive)
+    """counts; arrived when every plane axis is this close; 3"""
+    measurement_noise_counts: float = setting(0.0, positive, allow_zero=True)
+    """counts of encoder noise beyond quantization (1/sqrt(12) count); 0"""
+    kalman_input_std: float = setting(0.05, positive)
+    """the Kalman filter's input noise (normalized input); 0.05"""
+    kalman_disturbance_std: float = setting(0.01, positive)
+    """the Kalman filter's disturbance random walk per step; 0.01"""
+
+
+# -- [ident] ---------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class AxisGains:
+    """``[ident.AXIS]``: gains of the stabilizing controller
+    ``C(s) = kp + ki/s + kd s / (1 + s/ω_d)`` (report §3, fig. 3.1)."""
+
+    kp: float = setting(MISSING, positive)
+    """normalized input per count (required)"""
+    kd: float = setting(0.0, positive, allow_zero=True)
+    """input-seconds per count; 0"""
+    ki: float = setting(0.0, positive, allow_zero=True)
+    """input per count-second; 0"""
+    derivative_corner: float = setting(20.0, positive, unit="Hz")
+    """Hz, ``ω_d / 2π``, the derivative's low-pass; 20"""
+
+
+#: safe defaults (crossover near 1 Hz on the App. D models, phase margin above 60°)
+DEFAULT_GAINS = AxisGains(kp=0.08, kd=0.0005)
+
+
+@dataclass(frozen=True, kw_only=True)
+class IdentSettings:
+    """``[ident]``: everything that defines an experiment and its analysis (report §3,
+    docs/ident.md), with the gains per axis from ``[ident.AXIS]``.
+
+    Signal amplitudes are in the driver's units: ``noise_rms`` in normalized input,
+    ``sine_amplitude`` and ``guard_counts`` in encoder counts.
+    """
+
+    rate: float = setting(1000.0, positive, unit="Hz")
+    """Hz, the experiment's own sampling rate; 1000"""
+    duration: float = setting(60.0, positive, unit="s")
+    """s measured (after the settle time); 60"""
+    settle: float = setting(2.0, positive, allow_zero=True, unit="s")
+    """s of excitation discarded before measuring; 2"""
+    fade: float = setting(1.0, positive, allow_zero=True, unit="s")
+    """s of raised-cosine fade in (and out), at most ``settle``; 1"""
+    noise_rms: float = setting(0.4, positive, allow_zero=True)
+    """RMS of the shaped noise w (normalized input, at most 1); 0.4"""
+    noise_corner: float = setting(20.0, positive, unit="Hz")
+    """Hz, corner of the noise's 2nd-order low-pass (§3: 20 Hz)"""
+    sine_amplitude: float = setting(10.0, positive, allow_zero=True)
+    """counts, the reference sine r (keeps the axis moving); 10"""
+    sine_frequency: float = setting(0.25, positive, unit="Hz")
+    """Hz, the reference sine's; 0.25"""
+    guard_counts: float = setting(100.0, positive, allow_zero=True)
+    """counts; the run keeps at least this far from the end-stops; 100"""
+    approach_speed: float = setting(0.5, number, lo=0.0, lo_open=True, hi=1.0)
+    """fraction of the axis's max_velocity on the way to the centre, (0, 1]; 0.5"""
+    center: float | None = setting(None, number)
+    """counts to centre the run on; default the nearest feasible to the start"""
+    seed: int = setting(0, integer, lo=0)
+    """seed of the noise; 0"""
+    excitation: str = setting("noise", choice, options=("noise", "sines"))
+    """``noise`` or ``sines`` (the sine-only check, §3); noise"""
+    sine_check: tuple[float, ...] = setting((1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0), numbers,
+                                            lo=0.0, lo_open=True, unit="Hz")
+    """Hz, the frequencies of the sine-only check"""
+    resolution: float = setting(0.25, positive, unit="Hz")
+    """Hz, Welch resolution (segments of 1/resolution s); 0.25"""
+    band: tuple[float, float] = setting((0.5, 20.0), numbers, n=2)
+    """Hz, ``[fmin, fmax]`` the fit may use; [0.5, 20]"""
+    min_coherence: float = setting(0.5, number, lo=0.0, hi=1.0, hi_open=True)
+    """bins where S or PS is less coherent are not fitted, [0, 1); 0.5"""
+    order: int = setting(4, integer, lo=1, hi=12)
+    """poles of the fitted model, the integrator included; 4"""
+    zeros: int | None = setting(None, integer, lo=0)
+    """zeros of the model, below ``order``; default order - 2 (relative degree 2)"""
+    prune: bool = setting(True, boolean)
+    """drop pole-zero pairs the data do not support; true"""
+    gains: Mapping[str, AxisGains] = setting(MISSING, None, factory=dict)
+    """``[ident.AXIS]`` per axis; an axis without one takes :data:`DEFAULT_GAINS`"""
+
+    def check(self, where: str) -> None:
+        """The rules between fields (:func:`~.validate.read_table` runs it last)."""
+        if self.noise_rms > 1:
+            raise InvalidConfig(f"{where}: noise_rms {self.noise_rms} exceeds the input "
+                                f"range [-1, 1]")
+        if self.fade > self.settle + 1e-12:
+            raise InvalidConfig(f"{where}: fade ({self.fade} s) must not exceed settle "
+                                f"({self.settle} s)")
+        if self.duration * self.resolution < 2:
+            raise InvalidConfig(f"{where}: duration {self.duration} s holds fewer than two "
+                                f"Welch segments of 1/resolution = {1 / self.resolution:g} s")
+        lo, hi = self.band
+        if not 0 < lo < hi:
+            raise InvalidConfig(f"{where}: band must be [fmin, fmax] with 0 < fmin < fmax, "
+                                f"got [{lo:g}, {hi:g}]")
+        if self.excitation == "sines" and not self.sine_check:
+            raise InvalidConfig(f"{where}: sine excitation needs sine_check frequencies")
+        if self.zeros is not None and not self.zeros < self.order:
+            raise InvalidConfig(f"{where}: zeros must be an integer in 0 .. order - 1 "
+                                f"({self.order - 1}), got {self.zeros}")
+
+    def gains_for(self, axis: str) -> AxisGains:
+        return self.gains.get(axis, DEFAULT_GAINS)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["gains"] = {a: asdict(g) for a, g in self.gains.items()}
+        return d
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> IdentSettings:
+        known = {f for f in cls.__dataclass_fields__}
+        kw = {k: v for k, v in d.items() if k in known}
+        kw["gains"] = {a: AxisGains(**g) for a, g in dict(kw.get("gains", {})).items()}
+        for k in ("sine_check", "band"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
+
+
+def ident_table(tbl: Any, where: str, axes: tuple[str, ...]) -> IdentSettings:
+    """``[ident]`` with its ``[ident.AXIS]`` gains, read strictly (a sub-table that names
+    no configured axis is refused)."""
+    if not isinstance(tbl, Mapping):
+        raise InvalidConfig(f"{where} must be a table, got {short_repr(tbl)}")
+    rest = dict(tbl)
+    gains = {a: read_table(AxisGains, rest.pop(a), sub_where(where, a))
+             for a in axes if a in rest}
+    tables = [str(k) for k, v in rest.items() if isinstance(v, Mapping)]
+    if tables:
+        raise InvalidConfig(f"{sub_where(where, short_repr(tables[0]))}: no such axis "
+                            f"(axes: {', '.join(axes)})")
+    return read_table(IdentSettings, rest, where, gains=gains)
+
+
+def validate_settings(s: IdentSettings, where: str = "[ident]") -> IdentSettings:
+    """``s`` (built in code or loaded from a record) checked as if read from ``[ident]``;
+    :class:`InvalidConfig` for settings no experiment can have."""
+    tbl = as_table(s)
+    tbl.pop("gains")
+    tbl.update({a: as_table(g) for a, g in s.gains.items()})
+    return ident_table(tbl, where, tuple(s.gains))
+
+
+def with_overrides(s: IdentSettings, *, where: str = "[ident]", **kw: Any) -> IdentSettings:
+    """``s`` with the given fields replaced (``None`` values ignored), validated."""
+    given = {k: v for k, v in kw.items() if v is not None}
+    refuse_unknown(given, [k for k in IdentSettings.__dataclass_fields__ if k != "gains"],
+                   where)
+    return validate_settings(replace(s, **given), where)
+
+
+def ident_settings(cfg: RigConfig, **overrides: Any) -> IdentSettings:
+    """The rig's ``[ident]`` settings (``cfg.ident``) with ``overrides`` (keyword
+    arguments whose value is ``None`` are ignored), validated."""
+    return with_overrides(cfg.ident, where=f"{cfg.path}: [ident]", **overrides)
