@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
+from shovel.config.rig import RigConfig
+from shovel.config.settings import DaemonConfig, LogConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, decode_json
 from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
 from shovel.daemon.lifecycle import Lifecycle, Verdict
@@ -36,93 +38,36 @@ from shovel.planning.coarse.turning3d import space_axis_limits
 
 @dataclass
 class DaemonSettings:
-    """``[daemon]``, ``[log]`` and ``[bus]`` of the rig file, with command-line overrides."""
+    """What ``shovel run`` runs with: the rig's ``[daemon]`` and ``[log]`` settings, and its
+    name, endpoints and log folder once the command line (and ``$LOGS_DIRECTORY``) have
+    had their say."""
 
     rig: str
     listen: list[str] | None     # None: the endpoints of zenoh_file
     connect: list[str]
     log_dir: Path
-    zenoh_file: str | None = None
-    tolerance: float = 0.25
-    settle_time: float = 0.3
-    arrived_time: float = 1.0
-    margin: float = 0.0
-    radius: float = 0.0
-    turn: str = "circle"
-    planning_timeout: float = 10.0
-    max_fallback_cycles: int = 10
-    progress_timeout: float = 10.0
-    max_obstacles: int = 2000
-    priority: int = 0
-    helper_priority: int = 0
-    cpus: tuple[int, ...] = ()
-    lock_memory: bool = False
-    range_slack: int = 200
-    chunk_size: int = 64 * 1024
-    flush_interval: float = 0.25
-    rotate_mb: float = 512.0
-    queue_size: int = 8192
-    compression: str = "zstd"
+    zenoh_file: str | None
+    daemon: DaemonConfig
+    log: LogConfig
+    max_obstacles: int
 
     @classmethod
-    def from_config(cls, cfg, rig: str | None = None, listen: list[str] | None = None,
-                    log_dir: str | None = None,
+    def from_config(cls, cfg: RigConfig, rig: str | None = None,
+                    listen: list[str] | None = None, log_dir: str | None = None,
                     zenoh_file: str | None = None) -> DaemonSettings:
-        d, lg, bus = cfg.section("daemon"), cfg.section("log"), cfg.section("bus")
-        where = f"{cfg.path}"
-
-        def num(tbl: dict, key: str, default: float, lo: float = 0.0) -> float:
-            v = tbl.get(key, default)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= lo:
-                raise InvalidConfig(f"{where}: {key} must be a number >= {lo:g}, got {v!r}")
-            return float(v)
-
-        def endpoints(key: str, default: list[str]) -> list[str]:
-            v = bus.get(key, default)
-            if isinstance(v, str):
-                v = [v]
-            if not isinstance(v, list) or not all(isinstance(e, str) for e in v):
-                raise InvalidConfig(f"{where}: [bus] {key} must be a list of endpoints")
-            return list(v)
-
-        cpus = d.get("cpus", [])
-        if not isinstance(cpus, list) or not all(isinstance(c, int) for c in cpus):
-            raise InvalidConfig(f"{where}: [daemon] cpus must be a list of CPU numbers")
-        turn = d.get("turn", "circle")
-        if turn not in ("circle", "ellipse"):
-            raise InvalidConfig(f"{where}: [daemon] turn must be circle or ellipse")
-        comp = lg.get("compression", "zstd")
-        if comp not in ("zstd", "lz4", "none"):
-            raise InvalidConfig(f"{where}: [log] compression must be zstd, lz4 or none")
-        default_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or \
-            lg.get("dir", "out/logs")
-        zfile = zenoh_file or bus.get("zenoh_config")
-        if zfile is not None and not isinstance(zfile, str):
-            raise InvalidConfig(f"{where}: [bus] zenoh_config must be a path")
+        """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``) with these overrides."""
+        bus = cfg.bus
+        default_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or cfg.log.dir
+        zfile = zenoh_file or bus.zenoh_config
         if listen:
             listen_eps: list[str] | None = list(listen)
         elif zfile:
             listen_eps = None
         else:
-            listen_eps = endpoints("listen", [DEFAULT_ENDPOINT])
-        return cls(
-            rig=rig or cfg.name, listen=listen_eps, connect=endpoints("connect", []),
-            log_dir=Path(log_dir or default_dir), zenoh_file=zfile,
-            tolerance=num(d, "arrival_tolerance", 0.25), settle_time=num(d, "settle_time", 0.3),
-            arrived_time=num(d, "arrived_time", 1.0), margin=num(d, "margin", 0.0),
-            radius=num(d, "radius", 0.0), turn=turn,
-            planning_timeout=num(d, "planning_timeout", 10.0, 0.1),
-            max_fallback_cycles=int(num(d, "max_fallback_cycles", 10, 1)),
-            progress_timeout=num(d, "progress_timeout", 10.0),
-            max_obstacles=cfg.limits.max_obstacles,
-            priority=int(num(d, "realtime_priority", 0)), cpus=tuple(cpus),
-            helper_priority=int(num(d, "helper_priority", 0)),
-            lock_memory=bool(d.get("mlockall", False)),
-            range_slack=int(num(d, "range_slack_counts", 200)),
-            chunk_size=int(num(lg, "chunk_kb", 64, 1) * 1024),
-            flush_interval=num(lg, "flush_interval", 0.25, 0.01),
-            rotate_mb=num(lg, "rotate_mb", 512, 1), queue_size=int(num(lg, "queue", 8192, 16)),
-            compression=comp)
+            listen_eps = list(bus.listen) if bus.listen is not None else [DEFAULT_ENDPOINT]
+        return cls(rig=rig or cfg.name, listen=listen_eps, connect=list(bus.connect),
+                   log_dir=Path(log_dir or default_dir), zenoh_file=zfile, daemon=cfg.daemon,
+                   log=cfg.log, max_obstacles=cfg.limits.max_obstacles)
 
 
 def make_controller(cfg):
@@ -181,7 +126,7 @@ class Daemon:
         if self.driver is None:
             options = {}
             if self.sim_start is not None:
-                kind = self.driver_kind or self.cfg.section("driver").get("kind", "loopback")
+                kind = self.driver_kind or self.cfg.driver.kind
                 if kind != "loopback":
                     raise InvalidConfig(f"--sim-start places the simulated rig; the {kind} "
                                         f"driver is a real one")
@@ -194,11 +139,12 @@ class Daemon:
         if self.controller is None:
             self.controller = make_controller(self.cfg)
         self.field = self._load_field()
-        lifecycle = Lifecycle(self.s.tolerance, self.s.settle_time, self.s.arrived_time)
+        d, lg = self.s.daemon, self.s.log
+        lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
         self.logger = McapLogger(
-            self.s.log_dir, self.s.rig, queue_size=self.s.queue_size,
-            chunk_size=self.s.chunk_size, flush_interval=self.s.flush_interval,
-            rotate_bytes=int(self.s.rotate_mb * 1024 * 1024), compression=self.s.compression,
+            self.s.log_dir, self.s.rig, queue_size=lg.queue,
+            chunk_size=int(lg.chunk_kb * 1024), flush_interval=lg.flush_interval,
+            rotate_bytes=int(lg.rotate_mb * 1024 * 1024), compression=lg.compression,
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
                       "driver": getattr(self.driver, "kind", type(self.driver).__name__)})
@@ -207,14 +153,14 @@ class Daemon:
                              connect=self.s.connect, kinds=kinds,
                              max_request_bytes=self.cfg.limits.max_request_bytes,
                              zenoh_file=self.s.zenoh_file)
-        self.planner = PlannerProcess(timeout=self.s.planning_timeout)
+        self.planner = PlannerProcess(timeout=d.planning_timeout)
         self.loop = ControlLoop(
             self.cfg, self.driver, self.controller, lifecycle,
             publish_state=self.bus.publish_state, publish_fault=self.bus.publish_fault,
-            log=self.logger.log, notifier=self.notifier, range_slack=self.s.range_slack,
+            log=self.logger.log, notifier=self.notifier, range_slack=d.range_slack_counts,
             healthy=lambda: self.logger.alive, log_failure=lambda: self.logger.failure,
-            reopen_log=self.logger.reopen, max_fallback_cycles=self.s.max_fallback_cycles,
-            progress_timeout=self.s.progress_timeout)
+            reopen_log=self.logger.reopen, max_fallback_cycles=d.max_fallback_cycles,
+            progress_timeout=d.progress_timeout)
         self.loop.field = self.field
 
     def run(self) -> int:
@@ -231,9 +177,10 @@ class Daemon:
             # the helper threads (MCAP writer, Zenoh's runtime, request workers) inherit
             # this: real-time below the loop, off the loop's CPU, so that a normal process
             # never preempts one while it holds the interpreter lock the loop needs next
-            others = sorted(set(os.sched_getaffinity(0)) - set(self.s.cpus))
-            helpers = apply_realtime(min(self.s.helper_priority, max(0, self.s.priority - 1)),
-                                     others if self.s.cpus and others else None,
+            d = self.s.daemon
+            others = sorted(set(os.sched_getaffinity(0)) - set(d.cpus))
+            helpers = apply_realtime(min(d.helper_priority, max(0, d.realtime_priority - 1)),
+                                     others if d.cpus and others else None,
                                      timer_slack=False)
             try:
                 path = self.logger.start()
@@ -249,7 +196,7 @@ class Daemon:
                  + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
-            rt = apply_realtime(self.s.priority, list(self.s.cpus), self.s.lock_memory)
+            rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
             rt.merge_helpers(helpers)
             _say(rt.line())
             self.logger.log("/log", {"event": "started", "realtime": rt.line(),
@@ -353,7 +300,7 @@ class Daemon:
             req = parse_goal_request(obj, len(self.cfg.plane), self._field_dirs,
                                      self.s.max_obstacles)
             field = req.field if req.field is not None else self.loop.field
-            check_target(field, req.target, self._travel, self.s.margin, self.cfg.plane)
+            check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
             prep = self.loop.request("prepare_goal")
             if isinstance(prep, Verdict):
                 raise InvalidGoal(prep.reason)
@@ -365,9 +312,10 @@ class Daemon:
             start = prep["start"]
             plan = self.planner.plan(field=field, start=np.asarray(start).tolist(),
                                      goal=req.target.tolist(),
-                                     margin=self.s.margin,
-                                     radius=self.s.radius if req.radius is None else req.radius,
-                                     turn=req.turn or self.s.turn, count_unpruned=False,
+                                     margin=self.s.daemon.margin,
+                                     radius=self.s.daemon.radius if req.radius is None
+                                     else req.radius,
+                                     turn=req.turn or self.s.daemon.turn, count_unpruned=False,
                                      axis_limits=(space_axis_limits if len(self.cfg.plane)
                                                   == 3 else plane_axis_limits)(self.cfg))
             v = self.loop.request("start_goal", goal_id=goal_id, plan=plan,
@@ -408,7 +356,7 @@ class Daemon:
                                    f"{len(self.cfg.plane)}-D")
             snap = self.loop.request("snapshot")
             here = snap["hold"] if snap["hold"] is not None else snap["plane"]
-            grown = field.grown(self.s.margin)
+            grown = field.grown(self.s.daemon.margin)
             k = first_obstacle_containing(grown, here)
             if k is not None:
                 raise StartInObstacle(f"the rig's position ({', '.join(f'{v:g}' for v in here)})"

@@ -84,8 +84,9 @@ class _Bar:
 def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import IdentRefused
     from shovel.config.rig import load_config
+    from shovel.config.settings import ident_settings, with_overrides
     from shovel.daemon.jsonio import dumps
-    from shovel.ident.experiment import Record, ident_settings, with_overrides
+    from shovel.ident.experiment import Record
     from shovel.ident.pipeline import identify, write_model_file
 
     cfg = load_config(args.config)
@@ -164,7 +165,7 @@ def _measure(cfg, args, settings):
     from shovel.drivers.registry import make_driver
     from shovel.ident.experiment import run_experiment
 
-    kind = args.driver or cfg.section("driver").get("kind", "loopback")
+    kind = args.driver or cfg.driver.kind
     options = {}
     if kind == "loopback":
         # stepped: the simulation runs as fast as it goes, timed by its own clock
@@ -217,17 +218,11 @@ def _measure(cfg, args, settings):
 def _realtime(cfg) -> None:
     """On the wall clock, the daemon's real-time settings (``[daemon]``) for the run: a
     1 kHz loop in Python needs them on a busy machine (docs/ident.md)."""
-    from shovel.config.errors import InvalidConfig
     from shovel.daemon.realtime import apply_realtime
 
-    d = cfg.section("daemon")
-    prio, cpus, lock = d.get("realtime_priority", 0), d.get("cpus", []), d.get("mlockall", False)
-    if isinstance(prio, bool) or not isinstance(prio, int) or prio < 0 \
-            or not isinstance(cpus, list) or not all(isinstance(c, int) for c in cpus) \
-            or not isinstance(lock, bool):
-        raise InvalidConfig(f"{cfg.path}: [daemon] realtime_priority (int >= 0), cpus (list "
-                            f"of ints) and mlockall (bool) are malformed")
-    print("shovel ident: " + apply_realtime(prio, cpus, lock).line(), file=sys.stderr)
+    d = cfg.daemon
+    print("shovel ident: " + apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall).line(),
+          file=sys.stderr)
 
 
 def _normal_scheduling() -> None:
