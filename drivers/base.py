@@ -47,6 +47,8 @@ from shovel.config.errors import (
     ProtocolError,
     StaleReading,
 )
+from shovel.config.settings import SafetyConfig
+from shovel.config.validate import read_table
 
 if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
@@ -118,64 +120,26 @@ class AxisLimits:
     max_counts_per_s: float
 
 
-@dataclass(frozen=True)
-class SafetyConfig:
-    """The shared safety layer's settings (``[driver]`` in config/rig.toml).
-
-    Every field can be given in ``[driver]`` (all back ends), in ``[driver.KIND]`` (one
-    back end) or as a keyword argument of the driver (highest precedence).
-    """
-
-    limits: Mapping[str, AxisLimits]
-    max_command: float = 1.0
-    soft_margin_counts: float = 20.0
-    max_age_s: float = 0.1
-    jump_speed_factor: float = 3.0
-    jump_allowance_counts: float = 20.0
-    stall_time_s: float = 0.5
-    stall_command: float = 0.25
-    stall_counts: float = 3.0
-
-    FIELDS = ("max_command", "soft_margin_counts", "max_age_s", "jump_speed_factor",
-              "jump_allowance_counts", "stall_time_s", "stall_command", "stall_counts")
-
-    @classmethod
-    def from_config(cls, cfg: RigConfig, axes: tuple[str, ...],
-                    options: Mapping[str, Any] | None = None) -> SafetyConfig:
-        """Limits of ``axes`` from the axis tables, settings from ``options``."""
-        where = f"{cfg.path}: [driver]"
-        limits = {}
-        for a in axes:
-            if a not in cfg.axes:
-                raise InvalidConfig(f"{where}: driver axis {a!r} has no [axes.{a}] table")
-            ax = cfg.axes[a]
-            limits[a] = AxisLimits(ax.counts_min, ax.counts_max,
-                                   ax.max_velocity / ax.units_per_count)
-        vals: dict[str, float] = {}
-        for k in cls.FIELDS:
-            if options is None or k not in options:
-                continue
-            v = options[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < 0:
-                raise InvalidConfig(f"{where}: {k} must be a finite number >= 0, got {v!r}")
-            vals[k] = float(v)
-        out = cls(limits=limits, **vals)
-        if not 0 < out.max_command <= 1:
-            raise InvalidConfig(f"{where}: max_command must be in (0, 1], got {out.max_command}")
-        if out.max_age_s <= 0:
-            raise InvalidConfig(f"{where}: max_age_s must be > 0")
-        return out
+def axis_limits(cfg: RigConfig, axes: tuple[str, ...], kind: str) -> dict[str, AxisLimits]:
+    """The safety figures of ``axes`` from their ``[axes.NAME]`` tables."""
+    limits = {}
+    for a in axes:
+        if a not in cfg.axes:
+            raise InvalidConfig(f"{cfg.path}: [driver.{kind}]: driver axis {a!r} has no "
+                                f"[axes.{a}] table")
+        ax = cfg.axes[a]
+        limits[a] = AxisLimits(ax.counts_min, ax.counts_max,
+                               ax.max_velocity / ax.units_per_count)
+    return limits
 
 
-def driver_options(cfg: RigConfig, kind: str) -> dict[str, Any]:
-    """``[driver]`` settings shared by all back ends, overridden by ``[driver.KIND]``."""
-    top = cfg.section("driver")
-    shared = {k: v for k, v in top.items() if not isinstance(v, dict) and k != "kind"}
-    own = top.get(kind, {})
-    if not isinstance(own, dict):
-        raise InvalidConfig(f"{cfg.path}: [driver.{kind}] must be a table")
-    return {**shared, **own}
+def driver_settings(cfg: RigConfig, kind: str, **overrides: Any) -> Any:
+    """Back end ``kind``'s settings: ``[driver.KIND]`` over ``[driver]`` (``cfg.driver``),
+    then the keyword arguments of the driver (``None``: unset), checked by the same reader
+    (:func:`~shovel.config.validate.read_table`)."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    return read_table(type(cfg.driver.backend(kind)), given, f"{kind} driver",
+                      base=cfg.driver.backend(kind))
 
 
 class SafeDriver(Driver):
@@ -190,22 +154,19 @@ class SafeDriver(Driver):
     kind
         The registry name of the back end (for messages and health).
     safety
-        Settings of :class:`SafetyConfig` (keyword arguments of the concrete driver that
-        are not its own).
+        The safety layer's settings (the back end's, from :func:`driver_settings`);
+        default ``[driver]``'s.
     """
 
     kind = "driver"
 
     def __init__(self, cfg: RigConfig, axes: tuple[str, ...], kind: str,
-                 safety: Mapping[str, Any] | None = None) -> None:
-        unknown = sorted(set(safety or {}) - set(SafetyConfig.FIELDS))
-        if unknown:
-            raise InvalidConfig(f"{cfg.path}: [driver.{kind}]: unknown setting(s) "
-                                f"{', '.join(unknown)}")
+                 safety: SafetyConfig | None = None) -> None:
         self.cfg = cfg
         self.kind = kind
         self.axes = tuple(axes)
-        self.safety = SafetyConfig.from_config(cfg, self.axes, safety)
+        self.safety = safety if safety is not None else cfg.driver.safety
+        self.limits = axis_limits(cfg, self.axes, kind)
         self.is_open = False
         self.outputs: dict[str, float] = {a: 0.0 for a in self.axes}
         self.limited: dict[str, str] = {}          # axis -> "min"/"max" end-stop engaged
@@ -401,7 +362,7 @@ class SafeDriver(Driver):
         m = self.safety.soft_margin_counts
         self.limited = {}
         for a, u in commands.items():
-            lim, c = self.safety.limits[a], counts.get(a)
+            lim, c = self.limits[a], counts.get(a)
             if c is None:
                 continue
             if u > 0 and c >= lim.counts_max - m:
@@ -425,7 +386,7 @@ class SafeDriver(Driver):
             return
         dt = max(0.0, r.t - prev.t)
         for a in self.axes:
-            lim = self.safety.limits[a]
+            lim = self.limits[a]
             step = abs(r.counts[a] - prev.counts[a])
             allowed = self.safety.jump_speed_factor * lim.max_counts_per_s * dt \
                 + self.safety.jump_allowance_counts

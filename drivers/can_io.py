@@ -37,9 +37,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from shovel.config import settings
 from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
+from shovel.config.validate import as_table
 from shovel.drivers import pwm
-from shovel.drivers.base import Reading, SafeDriver
+from shovel.drivers.base import Reading, SafeDriver, driver_settings
 
 if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
@@ -51,12 +53,10 @@ N_ANALOG = 4
 STATUS_OUTPUTS_OFF = 0x01
 FLAG_SPEED, FLAG_DIRECTION, FLAG_ENABLE = 0x01, 0x02, 0x04
 
-#: default wiring of the RT100 on the I/O board (App. B, fig. B.1)
+#: the RT100's wiring on the I/O board (App. B, fig. B.1) as tables, from
+#: :data:`shovel.config.settings.DEFAULT_CHANNELS`
 DEFAULT_CHANNELS: dict[str, dict[str, Any]] = {
-    "elbow": {"encoder": 0, "output": "analog", "command": 0},
-    "shoulder": {"encoder": 1, "output": "analog", "command": 1},
-    "z": {"encoder": 2, "output": "pwm", "pwm": 0},
-}
+    a: as_table(c) for a, c in settings.DEFAULT_CHANNELS.items()}
 
 
 # -- frames (pure; the board simulator uses the same functions) ------------------------
@@ -111,80 +111,57 @@ class CANIODriver(SafeDriver):
     Parameters
     ----------
     cfg
-        The rig configuration.
-    interface, channel, bitrate, bus_options
-        The python-can bus (``can.Bus(interface=..., channel=..., ...)``).
-    axes
-        The axes (default: every configured axis with a channel).
-    channels
-        ``{axis: {encoder, output = "analog"|"pwm", command | pwm, encoder_scale,
-        encoder_offset, sign}}`` over :data:`DEFAULT_CHANNELS`.
-    mode
-        ``"sync"`` or ``"stream"`` (see the module).
-    sync_id, encoder_id, command_id, pwm_id
-        Frame IDs (encoder and PWM: base + channel).
-    timeout_s
-        How long a read waits for the board.
-    dac_full_scale
-        The amplifier command value at ``u = 1``.
-    board_sample_hz, pwm_carrier_hz, pwm_min_samples, speed_level, max_duty
-        The z PWM (:func:`~shovel.drivers.pwm.pwm_design`; refused when aliased).
-    **safety
-        Settings of the shared safety layer.
+        The rig configuration and its ``[driver.can]``
+        (:class:`~shovel.config.settings.CANConfig`).
+    **options
+        Any setting of ``[driver.can]``, over the configured one: ``interface``,
+        ``channel``, ``bitrate``, ``bus_options`` (the python-can bus,
+        ``can.Bus(interface=..., channel=..., ...)``); ``axes`` (default every configured
+        axis with a channel); ``channels`` (``{axis: {encoder, output = "analog"|"pwm",
+        command | pwm, encoder_scale, encoder_offset, sign}}`` over
+        :data:`DEFAULT_CHANNELS`); ``mode`` (``"sync"`` or ``"stream"``, see the module);
+        ``sync_id``, ``encoder_id``, ``command_id``, ``pwm_id`` (frame IDs; encoder and
+        PWM: base + channel); ``timeout_s`` (how long a read waits for the board);
+        ``dac_full_scale`` (the amplifier command value at ``u = 1``);
+        ``board_sample_hz``, ``pwm_carrier_hz``, ``pwm_min_samples``, ``speed_level``,
+        ``max_duty`` (the z PWM, :func:`~shovel.drivers.pwm.pwm_design`; refused when
+        aliased); the safety settings.
     """
 
-    def __init__(self, cfg: RigConfig, interface: str = "socketcan", channel: Any = "can0",
-                 bitrate: int | None = None, axes: tuple[str, ...] | list[str] | None = None,
-                 channels: Mapping[str, Mapping[str, Any]] | None = None, mode: str = "sync",
-                 sync_id: int = 0x080, encoder_id: int = 0x180, command_id: int = 0x200,
-                 pwm_id: int = 0x210, timeout_s: float = 0.02, dac_full_scale: int = 32767,
-                 board_sample_hz: float = 25000.0, pwm_carrier_hz: float = 250.0,
-                 pwm_min_samples: int = 50, speed_level: int = 1, max_duty: float = 1.0,
-                 bus_options: Mapping[str, Any] | None = None, **safety: Any) -> None:
+    def __init__(self, cfg: RigConfig, **options: Any) -> None:
+        s = driver_settings(cfg, "can", **options)
         where = f"{cfg.path}: [driver.can]"
-        wiring = {a: dict(v) for a, v in DEFAULT_CHANNELS.items()}
-        for a, v in (channels or {}).items():
-            if not isinstance(v, Mapping):
-                raise InvalidConfig(f"{where}: channels.{a} must be a table")
-            wiring[a] = {**wiring.get(a, {}), **v}
+        wiring = s.channels
+        axes = s.axes
         if axes is None:
             axes = tuple(a for a in (*cfg.plane, *cfg.axes) if a in wiring)
             axes = tuple(dict.fromkeys(axes))
-        super().__init__(cfg, tuple(axes), "can", safety)
-        if mode not in ("sync", "stream"):
-            raise InvalidConfig(f"{where}: mode must be 'sync' or 'stream', got {mode!r}")
+        super().__init__(cfg, tuple(axes), "can", s.safety)
         self.channels: dict[str, Channel] = {}
         for a in self.axes:
             w = wiring.get(a)
-            if w is None or "encoder" not in w:
+            if w is None or w.encoder is None:
                 raise InvalidConfig(f"{where}: no channel for axis {a} "
                                     f"(set channels.{a}.encoder = N)")
-            out = w.get("output", "analog")
-            if out not in ("analog", "pwm"):
-                raise InvalidConfig(f"{where}: channels.{a}.output must be analog or pwm")
-            idx = int(w.get("command" if out == "analog" else "pwm", 0))
-            if out == "analog" and not 0 <= idx < N_ANALOG:
+            idx = w.command if w.output == "analog" else w.pwm
+            if w.output == "analog" and not 0 <= idx < N_ANALOG:
                 raise InvalidConfig(f"{where}: channels.{a}.command must be 0..{N_ANALOG - 1}")
-            scale = float(w.get("encoder_scale", 1.0))
-            if scale == 0:
+            if w.encoder_scale == 0:
                 raise InvalidConfig(f"{where}: channels.{a}.encoder_scale must not be 0")
-            self.channels[a] = Channel(a, int(w["encoder"]), out, idx, scale,
-                                       float(w.get("encoder_offset", 0.0)),
-                                       -1.0 if float(w.get("sign", 1.0)) < 0 else 1.0)
+            self.channels[a] = Channel(a, w.encoder, w.output, idx, w.encoder_scale,
+                                       w.encoder_offset, -1.0 if w.sign < 0 else 1.0)
         enc = [c.encoder for c in self.channels.values()]
         outs = [(c.output, c.index) for c in self.channels.values()]
         if len(set(enc)) != len(enc) or len(set(outs)) != len(outs):
             raise InvalidConfig(f"{where}: two axes share an encoder or an output channel")
-        self.pwm = pwm.pwm_design(board_sample_hz, pwm_carrier_hz, int(pwm_min_samples))
-        if not 0 < max_duty <= 1 or timeout_s <= 0:
-            raise InvalidConfig(f"{where}: max_duty must be in (0, 1], timeout_s > 0")
-        self.interface, self.channel, self.bitrate = interface, channel, bitrate
-        self.bus_options = dict(bus_options or {})
-        self.mode, self.timeout_s = mode, float(timeout_s)
-        self.sync_id, self.encoder_id = int(sync_id), int(encoder_id)
-        self.command_id, self.pwm_id = int(command_id), int(pwm_id)
+        self.pwm = pwm.pwm_design(s.board_sample_hz, s.pwm_carrier_hz, s.pwm_min_samples)
+        self.interface, self.channel, self.bitrate = s.interface, s.channel, s.bitrate
+        self.bus_options = dict(s.bus_options)
+        self.mode, self.timeout_s = s.mode, s.timeout_s
+        self.sync_id, self.encoder_id = s.sync_id, s.encoder_id
+        self.command_id, self.pwm_id = s.command_id, s.pwm_id
         self.dac_full_scale, self.speed_level, self.max_duty = \
-            int(dac_full_scale), int(speed_level), float(max_duty)
+            s.dac_full_scale, s.speed_level, s.max_duty
         self._by_id = {self.encoder_id + c.encoder: c for c in self.channels.values()}
         self._bus = None
         self._seq = 0

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from shovel.config.errors import InvalidConfig, LinkLost
-from shovel.drivers.base import Reading, SafeDriver
+from shovel.drivers.base import Reading, SafeDriver, driver_settings
 from shovel.planning.control.models import AxisModel
 from shovel.planning.control.plant import LoopbackPlant
 
@@ -30,34 +30,29 @@ class LoopbackDriver(SafeDriver):
     Parameters
     ----------
     cfg
-        The rig configuration: the axes (all configured ones unless ``axes`` is given),
-        their encoder ranges (the plant's hard end-stops) and the model file.
-    clock
-        ``"wall"``: the plant advances with the real time elapsed between calls (the
-        daemon); ``"stepped"``: it advances only in :meth:`advance` and readings are timed
-        by the simulated clock (simulation, tests).
-    seed, noise_counts, internal_dt
-        As for :class:`LoopbackPlant`.
+        The rig configuration: the axes, their encoder ranges (the plant's hard
+        end-stops), the model file and ``[driver.loopback]``
+        (:class:`~shovel.config.settings.LoopbackConfig`: ``clock``, ``seed``,
+        ``noise_counts``, ``internal_dt``, ``axes``, ``initial_counts``, the safety
+        settings).
     models
         ``{axis: AxisModel}``; default: the configured model file (App. D).
-    initial_counts
-        Start positions; default: the middle of each axis's encoder range.
-    axes
-        The axes to simulate (default: every configured axis, plane axes first).
-    **safety
-        Settings of the shared safety layer (:class:`~shovel.drivers.base.SafetyConfig`).
+    **options
+        Any setting of ``[driver.loopback]``, over the configured one. ``clock``:
+        ``"wall"``, the plant advances with the real time elapsed between calls (the
+        daemon); ``"stepped"``, it advances only in :meth:`advance` and readings are timed
+        by the simulated clock (simulation, tests). ``axes``: default every configured
+        axis, plane axes first. ``initial_counts``: default the middle of each axis's
+        encoder range.
     """
 
-    def __init__(self, cfg: RigConfig, clock: str = "wall", seed: int = 0,
-                 noise_counts: float = 0.0, models: Mapping[str, AxisModel] | None = None,
-                 initial_counts: Mapping[str, float] | None = None, internal_dt: float = 0.001,
-                 axes: tuple[str, ...] | list[str] | None = None, **safety: Any) -> None:
-        if clock not in ("wall", "stepped"):
-            raise InvalidConfig(f"{cfg.path}: [driver.loopback] clock must be 'wall' or "
-                                f"'stepped', got {clock!r}")
+    def __init__(self, cfg: RigConfig, models: Mapping[str, AxisModel] | None = None,
+                 **options: Any) -> None:
+        s = driver_settings(cfg, "loopback", **options)
+        axes = s.axes
         if axes is None:
             axes = tuple(cfg.plane) + tuple(a for a in cfg.axes if a not in cfg.plane)
-        super().__init__(cfg, tuple(axes), "loopback", safety)
+        super().__init__(cfg, tuple(axes), "loopback", s.safety)
         if models is None:
             from shovel.planning.control.models import load_models
 
@@ -66,13 +61,13 @@ class LoopbackDriver(SafeDriver):
         if missing:
             raise InvalidConfig(f"loopback driver: no model for axis {', '.join(missing)}")
         start = {a: (cfg.axes[a].counts_min + cfg.axes[a].counts_max) / 2 for a in self.axes}
-        for a, v in (initial_counts or {}).items():
+        for a, v in (s.initial_counts or {}).items():
             if a not in start:
                 raise InvalidConfig(f"loopback driver: initial_counts names unknown axis {a!r}")
             start[a] = float(v)
-        self.clock = clock
-        self.plant = LoopbackPlant({a: models[a] for a in self.axes}, internal_dt, start,
-                                   noise_counts, seed,
+        self.clock = s.clock
+        self.plant = LoopbackPlant({a: models[a] for a in self.axes}, s.internal_dt, start,
+                                   s.noise_counts, s.seed,
                                    limits={a: (cfg.axes[a].counts_min, cfg.axes[a].counts_max)
                                            for a in self.axes})
         self._u: dict[str, float] = {a: 0.0 for a in self.axes}

@@ -18,12 +18,12 @@ most ``1 / min_samples``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from shovel.config.errors import InvalidConfig
+from shovel.config.validate import integer, positive
 
 
 @dataclass(frozen=True)
@@ -51,11 +51,8 @@ def pwm_design(sample_rate_hz: float, carrier_hz: float, min_samples: int = 50) 
     (fewer than ``min_samples`` samples a period: App. B's aliasing warning).
     """
     for name, v in (("board sample rate", sample_rate_hz), ("PWM carrier", carrier_hz)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                or v <= 0:
-            raise InvalidConfig(f"{name} must be a number > 0 Hz, got {v!r}")
-    if min_samples < 2:
-        raise InvalidConfig(f"pwm_min_samples must be >= 2, got {min_samples}")
+        positive(v, name, unit="Hz")
+    integer(min_samples, "pwm_min_samples", lo=2)
     n = int(round(sample_rate_hz / carrier_hz))
     if n < min_samples:
         raise InvalidConfig(

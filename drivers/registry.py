@@ -2,7 +2,9 @@
 
 ``[driver]`` in config/rig.toml holds ``kind`` and the safety settings shared by every
 back end; ``[driver.KIND]`` holds that back end's own settings (and may override the
-shared ones); keyword arguments of :func:`make_driver` override both.
+shared ones); keyword arguments of :func:`make_driver` override both. All of them are
+read, typed and checked, in :mod:`shovel.config.settings` (:class:`DriverConfig`); a back
+end takes its own with :func:`~shovel.drivers.base.driver_settings`.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from shovel.config.errors import InvalidConfig
-from shovel.drivers.base import SafeDriver, driver_options
+from shovel.drivers.base import SafeDriver
 
 if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
@@ -48,8 +50,7 @@ def make_driver(cfg: RigConfig, kind: str | None = None, **options: Any) -> Safe
         Settings of the back end and of the safety layer, over those in the config.
     """
     if kind is None:
-        kind = cfg.section("driver").get("kind", "loopback")
+        kind = cfg.driver.kind
     if not isinstance(kind, str):
         raise InvalidConfig(f"{cfg.path}: [driver] kind must be a string")
-    cls = driver_class(kind)
-    return cls(cfg, **{**driver_options(cfg, kind), **options})
+    return driver_class(kind)(cfg, **options)

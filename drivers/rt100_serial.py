@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
 from shovel.drivers import rt100_protocol as proto
-from shovel.drivers.base import Reading, SafeDriver
+from shovel.drivers.base import Reading, SafeDriver, driver_settings
 
 if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
@@ -38,46 +38,31 @@ class RT100SerialDriver(SafeDriver):
     Parameters
     ----------
     cfg
-        The rig configuration.
-    port
-        The serial device (``/dev/ttyUSB0``) or any pyserial URL.
-    axes
-        Axes to drive (default: the plane axes); each needs a controller.
-    controllers
-        ``{axis: [board, controller]}`` over :data:`~rt100_protocol.CONTROLLERS`.
-    baudrate, timeout_s, turnaround_s
-        Line speed; how long to wait for a reply; the board's assumed reply latency (used
-        for the sustained rate only).
-    counts_per_s
-        ``{axis: g}`` velocity at ``u = 1``; default from the axis models.
-    max_lead_counts
-        How far a set point may run ahead of the measured position (default ``3 g T``).
-    stop_mode
-        ``"dead"``, ``"ramp"``, ``"free"`` or ``"free_off"``: what stop sends.
-    retries
-        Transactions retried (after flushing the line) on a protocol error.
-    parameters
-        ``{axis: {PARAM: value}}`` written at open (e.g. ``SPEED``, ``KP``).
-    strict_step
-        Refuse a loop step shorter than :meth:`min_step`.
-    step
-        The loop's step ``T`` (default ``[rig] step``): writes are expected once a step.
-    **safety
-        Settings of the shared safety layer.
+        The rig configuration and its ``[driver.serial]``
+        (:class:`~shovel.config.settings.SerialConfig`).
+    **options
+        Any setting of ``[driver.serial]``, over the configured one: ``port`` (the serial
+        device, ``/dev/ttyUSB0``, or any pyserial URL); ``axes`` (default the plane axes;
+        each needs a controller); ``controllers`` (``{axis: [board, controller]}`` over
+        :data:`~rt100_protocol.CONTROLLERS`); ``baudrate``, ``timeout_s``, ``turnaround_s``
+        (line speed; how long to wait for a reply; the board's assumed reply latency, for
+        the sustained rate only); ``counts_per_s`` (``{axis: g}`` velocity at ``u = 1``,
+        default from the axis models); ``max_lead_counts`` (how far a set point may run
+        ahead of the measured position, default ``3 g T``); ``stop_mode`` (``"dead"``,
+        ``"ramp"``, ``"free"`` or ``"free_off"``: what stop sends); ``retries``
+        (transactions retried, after flushing the line, on a protocol error);
+        ``parameters`` (``{axis: {PARAM: value}}`` written at open, e.g. ``SPEED``,
+        ``KP``); ``strict_step`` (refuse a loop step shorter than :meth:`min_step`);
+        ``step`` (the loop's step ``T``, default ``[rig] step``: writes are expected once
+        a step); the safety settings.
     """
 
-    def __init__(self, cfg: RigConfig, port: str | None = None,
-                 axes: tuple[str, ...] | list[str] | None = None,
-                 controllers: Mapping[str, Any] | None = None,
-                 baudrate: int = proto.BAUDRATE, timeout_s: float = 0.05,
-                 turnaround_s: float = 0.002, counts_per_s: Mapping[str, float] | None = None,
-                 max_lead_counts: float | None = None, stop_mode: str = "dead",
-                 retries: int = 1, parameters: Mapping[str, Mapping[str, int]] | None = None,
-                 strict_step: bool = True, step: float | None = None,
-                 **safety: Any) -> None:
+    def __init__(self, cfg: RigConfig, **options: Any) -> None:
+        s = driver_settings(cfg, "serial", **options)
         where = f"{cfg.path}: [driver.serial]"
-        super().__init__(cfg, tuple(axes or cfg.plane), "serial", safety)
-        ctrls = {**proto.CONTROLLERS, **{k: tuple(v) for k, v in (controllers or {}).items()}}
+        super().__init__(cfg, tuple(s.axes or cfg.plane), "serial", s.safety)
+        ctrls = {**proto.CONTROLLERS, **{k: tuple(v) if isinstance(v, list | tuple) else (v,)
+                                         for k, v in (s.controllers or {}).items()}}
         missing = [a for a in self.axes if a not in ctrls]
         if missing:
             raise InvalidConfig(f"{where}: no controller for axis {', '.join(missing)} "
@@ -92,24 +77,20 @@ class RT100SerialDriver(SafeDriver):
                                     f"controller 0..7], got {list(bc)}")
             self.controllers[a] = (bc[0], bc[1])
         try:
-            self.stop_mode = proto.StopMode[str(stop_mode).upper()]
+            self.stop_mode = proto.StopMode[s.stop_mode.upper()]
         except KeyError:
             raise InvalidConfig(f"{where}: stop_mode must be one of "
                                 f"{', '.join(m.name.lower() for m in proto.StopMode)}") from None
-        if not (timeout_s > 0 and baudrate > 0 and turnaround_s >= 0 and retries >= 0):
-            raise InvalidConfig(f"{where}: timeout_s, baudrate must be > 0, turnaround_s, "
-                                f"retries >= 0")
-        self.port, self.baudrate, self.timeout_s = port, int(baudrate), float(timeout_s)
-        self.turnaround_s, self.retries = float(turnaround_s), int(retries)
+        self.port, self.baudrate, self.timeout_s = s.port, s.baudrate, s.timeout_s
+        self.turnaround_s, self.retries = s.turnaround_s, s.retries
         self.rate = proto.serial_rate(len(self.axes), self.baudrate, self.turnaround_s)
-        self.step = float(cfg.step if step is None else step)
-        if not self.step > 0:
-            raise InvalidConfig(f"{where}: step must be > 0")
-        if strict_step and self.step < self.rate.min_step:
+        self.step = float(cfg.step if s.step is None else s.step)
+        if s.strict_step and self.step < self.rate.min_step:
             raise InvalidConfig(
                 f"{where}: {len(self.axes)} axes take {self.rate.cycle_s * 1e3:.1f} ms a cycle "
                 f"at {self.baudrate} baud ({self.rate.bytes} bytes); [rig] step "
                 f"{self.step:g} s is shorter than the {self.rate.min_step:g} s this sustains")
+        counts_per_s, max_lead_counts = s.counts_per_s, s.max_lead_counts
         if counts_per_s is None:
             from shovel.planning.control.models import load_models
 
@@ -118,7 +99,7 @@ class RT100SerialDriver(SafeDriver):
         self.gain = {a: float(counts_per_s[a]) for a in self.axes}
         self.max_lead = {a: float(max_lead_counts) if max_lead_counts is not None
                          else 3 * self.gain[a] * self.step for a in self.axes}
-        self.parameters = {a: dict(p) for a, p in (parameters or {}).items()}
+        self.parameters = {a: dict(p) for a, p in (s.parameters or {}).items()}
         for a, ps in self.parameters.items():
             if a not in self.controllers:
                 raise InvalidConfig(f"{where}: parameters for unknown axis {a!r}")
@@ -178,7 +159,7 @@ class RT100SerialDriver(SafeDriver):
 
     def _position(self, axis: str) -> int:
         b, c = self.controllers[axis]
-        lim = self.safety.limits[axis]
+        lim = self.limits[axis]
         slack = self.safety.jump_allowance_counts + self.safety.soft_margin_counts + 100
         for attempt in range(self.retries + 1):
             self._select(b)
@@ -241,7 +222,7 @@ class RT100SerialDriver(SafeDriver):
             u = commands[a]
             if u == 0.0:
                 continue                       # the board holds the last set point
-            lim, pos = self.safety.limits[a], self._pos[a]
+            lim, pos = self.limits[a], self._pos[a]
             sp = self._sp[a] + u * self.gain[a] * self.step
             sp = min(pos + self.max_lead[a], max(pos - self.max_lead[a], sp))
             sp = min(lim.counts_max - m, max(lim.counts_min + m, sp))

@@ -13,6 +13,7 @@ from scipy import signal
 
 from shovel.config.errors import IdentAborted, IdentRefused, InvalidConfig, InvalidRecord
 from shovel.config.rig import load_config
+from shovel.config.settings import ident_settings, with_overrides
 from shovel.daemon import cli
 from shovel.drivers.registry import make_driver
 from shovel.ident.experiment import (
@@ -21,11 +22,9 @@ from shovel.ident.experiment import (
     Record,
     band_limited_noise,
     closed_loop_responses,
-    ident_settings,
     plan_experiment,
     run_experiment,
     run_plan,
-    with_overrides,
 )
 from shovel.ident.fit import fit_frf, step_response
 from shovel.ident.frf import FrequencyResponse, record_frf
@@ -361,8 +360,8 @@ def test_measurement_uses_only_the_measure_phase(records):
 
 @pytest.mark.parametrize("ident_tbl, match", [
     ({"wrist": {"kp": 1.0}}, "no such axis"),
-    ({"z": {"kp": 0.1, "kq": 1}}, "unknown gain"),
-    ({"nois_rms": 0.3}, "unknown setting"),
+    ({"z": {"kp": 0.1, "kq": 1}}, r"\[ident.z\]: unknown setting\(s\) 'kq'; allowed: kp"),
+    ({"nois_rms": 0.3}, r"\[ident\]: unknown setting\(s\) 'nois_rms'; allowed: rate"),
     ({"noise_rms": 2.0}, "exceeds the input range"),
     ({"band": [5.0, 1.0]}, "band"),
     ({"order": 0}, "order"),
@@ -375,9 +374,8 @@ def test_bad_ident_config(tmp_path, ident_tbl, match):
 
     data = tomllib.loads(CFG.path.read_text())
     data["ident"] = ident_tbl
-    cfg = parse_config(data, tmp_path / "rig.toml")
-    with pytest.raises(InvalidConfig, match=match):
-        ident_settings(cfg)
+    with pytest.raises(InvalidConfig, match=match):   # refused as the file is read
+        parse_config(data, tmp_path / "rig.toml")
 
 
 def test_shovel_sim_reaches_the_goal_with_identified_models(records, tmp_path, capsys):

@@ -134,8 +134,10 @@ def test_open_selects_board_1_and_writes_parameters(sim):
 
 def test_no_port_and_bad_port():
     cfg = load_config()
+    data = tomllib.loads(default_config_path().read_text())
+    del data["driver"]["serial"]["port"]            # a rig file that names no port
     with pytest.raises(InvalidConfig, match="needs port"):
-        RT100SerialDriver(cfg).open()
+        RT100SerialDriver(parse_config(data, default_config_path())).open()
     d = RT100SerialDriver(cfg, port="/dev/does-not-exist")
     with pytest.raises(LinkLost, match="cannot open"):
         d.open()
