@@ -9,9 +9,9 @@ App. D models for the loopback driver and the simulator.
 
 from shovel.planning.control.controller import ControlStep, PlaneController
 from shovel.planning.control.models import AxisModel, load_models
-from shovel.planning.control.mpc import MPCSettings, PlaneMPC
+from shovel.planning.control.mpc import PlaneMPC
 from shovel.planning.control.plant import LoopbackPlant
 from shovel.planning.control.reference import reference_points
 
-__all__ = ["AxisModel", "ControlStep", "LoopbackPlant", "MPCSettings", "PlaneController",
+__all__ = ["AxisModel", "ControlStep", "LoopbackPlant", "PlaneController",
            "PlaneMPC", "load_models", "reference_points"]

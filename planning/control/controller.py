@@ -21,42 +21,21 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from shovel.config.errors import InvalidConfig
+from shovel.config.rig import RigConfig
+from shovel.config.settings import MPCConfig
+from shovel.config.validate import number, read_table
 from shovel.planning.control.corridor import Corridors, route_corridors
 from shovel.planning.control.estimator import KalmanFilter, rest_state
 from shovel.planning.control.models import AxisModel, load_models
-from shovel.planning.control.mpc import MPCSettings, PlaneMPC
+from shovel.planning.control.mpc import PlaneMPC
 from shovel.planning.control.reduction import controller_models
 from shovel.planning.control.reference import _steps, horizon_corners, reference_points
-
-#: the ``[mpc]`` defaults (App. C: Np = Nc = 5, 0.03 s, W1, reference method 2)
-DEFAULTS: dict[str, Any] = {
-    "horizon": 5,
-    "control_horizon": 5,
-    "weights": "W1",
-    "reference": 2,
-    "cost": "l2",
-    "reduction": 2,            # controller model order per axis (int, table, or "none")
-    "input_weight": 1e-3,
-    "rate_weight": 1e-2,
-    "slack_weight": 1e5,
-    "slack_quadratic": 1e4,
-    "corridor_rows": 8,        # obstacle rows per predicted step (+ 2 d wall rows)
-    "backoff_counts": 1.0,     # corridor tightening beyond half a step, in counts
-    "endstop_margin_counts": 25.0,  # walls this far inside the encoder range
-    "rate_limit": 1.0,         # |input change| per step, or "auto" (from max_acceleration)
-    "input_limit": 1.0,        # |u| <= this
-    "max_iter": 60,
-    "arrive_tolerance_counts": 3.0,
-    "measurement_noise_counts": 0.0,   # beyond quantization (1/sqrt(12) count)
-    "kalman_input_std": 0.05,
-    "kalman_disturbance_std": 0.01,
-}
 
 
 @dataclass
@@ -83,39 +62,30 @@ class ControlStep:
     detail: str = ""              # why a fallback was taken (the solver's status)
 
 
-def mpc_options(cfg: Any, **overrides: Any) -> dict[str, Any]:
-    """``DEFAULTS`` < the rig's ``[mpc]`` table < ``overrides`` (``None`` means unset)."""
-    opts = dict(DEFAULTS)
-    table = cfg.section("mpc") if cfg is not None else {}
-    unknown = sorted(set(table) - set(DEFAULTS) - {"dt"})
-    if unknown:
-        raise InvalidConfig(f"[mpc]: unknown key(s) {', '.join(unknown)}")
-    opts.update(table)
-    opts.update({k: v for k, v in overrides.items() if v is not None})
-    return opts
+def mpc_settings(cfg: RigConfig, **overrides: Any) -> MPCConfig:
+    """The rig's ``[mpc]`` settings (``cfg.mpc``) with keyword ``overrides`` (``None``:
+    unset), checked as the table was (:func:`~shovel.config.validate.read_table`).
 
-
-def _positive(opts: dict, key: str, allow_zero: bool = False) -> float:
-    v = opts[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-            or v < 0 or (v == 0 and not allow_zero):
-        raise InvalidConfig(f"mpc: {key} must be a number {'>=' if allow_zero else '>'} 0, "
-                            f"got {v!r}")
-    return float(v)
+    A control horizon not asked for is the configured one, but never longer than the
+    prediction horizon (``--horizon 3`` alone gives Np = Nc = 3).
+    """
+    given = {k: v for k, v in overrides.items() if v is not None}
+    s = read_table(MPCConfig, given, "mpc", base=cfg.mpc)
+    if "control_horizon" not in given:
+        s = replace(s, control_horizon=min(s.control_horizon, s.horizon))
+    return s
 
 
 def _orders(spec: Any, axes: list[str]) -> dict[str, int | None]:
-    if spec is None or spec == "none":
+    """Controller model order per axis from ``[mpc] reduction`` (None: the full model)."""
+    if spec == "none":
         return {a: None for a in axes}
-    if isinstance(spec, dict):
+    if isinstance(spec, Mapping):
         bad = [a for a in spec if a not in axes]
         if bad:
             raise InvalidConfig(f"mpc.reduction: unknown axis {', '.join(bad)}")
-        return {a: (None if spec.get(a) in (None, "none") else int(spec[a])) for a in axes}
-    if isinstance(spec, int) and not isinstance(spec, bool):
-        return {a: spec for a in axes}
-    raise InvalidConfig(f"mpc.reduction must be an order, a table of orders or 'none', "
-                        f"got {spec!r}")
+        return {a: (None if spec.get(a, "none") == "none" else int(spec[a])) for a in axes}
+    return {a: int(spec) for a in axes}
 
 
 def _lq_gain(model: AxisModel, q_output: float, r_input: float) -> np.ndarray:
@@ -133,54 +103,59 @@ class PlaneController:
     Parameters
     ----------
     cfg
-        The rig configuration (plane axes, units, limits, step, ``[mpc]`` table).
+        The rig configuration (plane axes, units, limits, step, ``[mpc]`` settings).
     models
-        Identified models per axis (the "actual system"); default: the rig's model file.
-    horizon, control_horizon, weights, reference, cost
-        Override the ``[mpc]`` table (App. C defaults).
-    **kw
-        Any other ``[mpc]`` key (``reduction``, ``input_weight``, ...) and ``dt``.
+        Identified models per axis (the "actual system", §6); default: the rig's model
+        file (App. D).
+    dt
+        The controller's step, s; default ``[rig] step`` (App. C: 0.03).
+    **overrides
+        Any ``[mpc]`` setting (:class:`~shovel.config.settings.MPCConfig`: ``horizon``,
+        ``control_horizon``, ``weights``, ``reference``, ``cost``, ``reduction``,
+        ``input_weight``, ...), over the rig's; ``None`` leaves it as configured.
     """
 
-    def __init__(self, cfg: Any, models: Mapping[str, AxisModel] | None = None, *,
-                 horizon: int | None = None, control_horizon: int | None = None,
-                 weights: Any = None, reference: int | None = None, cost: str | None = None,
-                 **kw: Any) -> None:
+    def __init__(self, cfg: RigConfig, models: Mapping[str, AxisModel] | None = None, *,
+                 dt: float | None = None, **overrides: Any) -> None:
         self.cfg = cfg
-        dt = kw.pop("dt", None)
-        self.dt = float(dt if dt is not None else cfg.step)
-        if not (math.isfinite(self.dt) and 0.001 <= self.dt <= 1.0):
-            raise InvalidConfig(f"mpc: step {self.dt} s is outside 0.001 .. 1 s")
-        self.opts = o = mpc_options(cfg, horizon=horizon, control_horizon=control_horizon,
-                                    weights=weights, reference=reference, cost=cost, **kw)
-        if o["reference"] not in (1, 2, 3):
-            raise InvalidConfig(f"mpc: reference method must be 1, 2 or 3, got "
-                                f"{o['reference']!r}")
-        if control_horizon is None and isinstance(o["horizon"], int) and \
-                isinstance(o["control_horizon"], int):
-            # Nc not asked for: the configured one, but never longer than Np
-            o["control_horizon"] = min(o["control_horizon"], o["horizon"])
-        self.method = int(o["reference"])
+        self._settings(cfg, dt, overrides)
+        self._models(cfg, models)
+        self._filters()
+        self._limits(cfg)
+        self._rows_in_use = -1
+        self._build_mpc(self.obstacle_rows)
+        self._clear_route()
+
+    def _settings(self, cfg: RigConfig, dt: float | None, overrides: dict) -> None:
+        """The step and the ``[mpc]`` settings in force (App. C defaults)."""
+        self.dt = number(float(dt if dt is not None else cfg.step), "mpc: step", lo=0.001,
+                         hi=1.0, unit="s")
+        self.settings = mpc_settings(cfg, **overrides)
+        self.method = self.settings.reference
         self.plane = tuple(cfg.plane)
         self.axes = tuple(cfg.axes)
         self.held = tuple(a for a in self.axes if a not in self.plane)
+
+    def _models(self, cfg: RigConfig, models: Mapping[str, AxisModel] | None) -> None:
+        """The identified models (the "actual system", App. D) and the controller's own,
+        reduced per ``[mpc] reduction`` (the §6 "model"), in their native time domain."""
         if models is None:
             models = load_models(cfg.models_path, axes=list(self.axes))
         missing = [a for a in self.axes if a not in models]
         if missing:
             raise InvalidConfig(f"no model for axis {', '.join(missing)}")
         self.full_models = {a: models[a] for a in self.axes}
-        #: the controller's models in their native time domain (reduced per [mpc] reduction)
-        self.models = controller_models(self.full_models, _orders(o["reduction"],
+        self.models = controller_models(self.full_models, _orders(self.settings.reduction,
                                                                   list(self.axes)))
         self.upc = {a: cfg.axes[a].units_per_count for a in self.axes}
         self.to_units = {a: cfg.axes[a].to_units for a in self.axes}
-        u_lim = _positive(o, "input_limit")
-        if u_lim > 1.0:
-            raise InvalidConfig("mpc: input_limit must be <= 1 (normalized command)")
-        meas = math.sqrt(1.0 / 12.0 + _positive(o, "measurement_noise_counts", True) ** 2)
 
-        # discrete models in the axes' engineering units, filters, limits
+    def _filters(self) -> None:
+        """Per axis the model discretized at the step in engineering units, its velocity
+        gain and its steady-state Kalman filter with an input disturbance (:mod:`.estimator`);
+        the held axes' LQ regulators; the fine-step blocks for late steps."""
+        s = self.settings
+        meas = math.sqrt(1.0 / 12.0 + s.measurement_noise_counts ** 2)
         self._disc: dict[str, AxisModel] = {}
         self.filters: dict[str, KalmanFilter] = {}
         self.gain = {}
@@ -189,48 +164,42 @@ class PlaneController:
             m = AxisModel(a, m.A, m.B, m.C * self.upc[a], m.D * self.upc[a], m.dt, m.source)
             self._disc[a] = m
             self.gain[a] = m.velocity_gain()             # units/s per unit input
-            self.filters[a] = KalmanFilter.design(
-                m, meas * self.upc[a], _positive(o, "kalman_input_std"),
-                _positive(o, "kalman_disturbance_std"))
-        self.rate_max = {}
-        for a in self.axes:
-            if o["rate_limit"] == "auto":
-                r = cfg.axes[a].max_acceleration * self.dt / abs(self.gain[a])
-            else:
-                r = _positive(o, "rate_limit")
-            self.rate_max[a] = min(float(r), 2.0 * u_lim)
-        P = self.plane
-        self.step_distance = np.array([cfg.axes[a].max_velocity * self.dt for a in P])
-        self.backoff = np.array([0.5 * abs(self.gain[a]) * u_lim * self.dt
-                                 + _positive(o, "backoff_counts", True) * self.upc[a]
-                                 for a in P])
-        self.tolerance = np.array([_positive(o, "arrive_tolerance_counts") * self.upc[a]
-                                   for a in P])
-        em = _positive(o, "endstop_margin_counts", True)
-        lo = np.array([self.to_units[a](cfg.axes[a].counts_min + em) for a in P])
-        hi = np.array([self.to_units[a](cfg.axes[a].counts_max - em) for a in P])
-        if np.any(lo >= hi):
-            raise InvalidConfig("mpc: endstop_margin_counts leaves no range on some axis")
-        self.axis_box = np.stack([lo, hi])
-        self.obstacle_rows = int(o["corridor_rows"])
-        if self.obstacle_rows < 0:
-            raise InvalidConfig("mpc: corridor_rows must be >= 0")
-        self.settings = MPCSettings(
-            horizon=int(o["horizon"]), control_horizon=int(o["control_horizon"]),
-            weights=o["weights"] if isinstance(o["weights"], str) else tuple(o["weights"]),
-            cost=str(o["cost"]), input_weight=float(o["input_weight"]),
-            rate_weight=float(o["rate_weight"]), slack_weight=float(o["slack_weight"]),
-            slack_quadratic=float(o["slack_quadratic"]),
-            corridor_rows=self.obstacle_rows + 2 * len(P), max_iter=int(o["max_iter"]))
-        self.u_lim = u_lim
-        self.settings.check()
-        self._rows_in_use = -1
-        self._build_mpc(self.obstacle_rows)
+            self.filters[a] = KalmanFilter.design(m, meas * self.upc[a], s.kalman_input_std,
+                                                  s.kalman_disturbance_std)
         self.hold_gain = {a: _lq_gain(self._disc[a], 1.0 / self.upc[a] ** 2, 30.0)
                           for a in self.held}
         self._dt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         # late steps: the ZOH block at a fine step, raised to a power (_filter_matrices)
         self._fine = {a: self._fine_block(a) for a in self.axes}
+
+    def _limits(self, cfg: RigConfig) -> None:
+        """Input and rate bounds; each axis's travel per step (the references' spacing,
+        §7.1); the corridor tightening that keeps the chord between two predicted points
+        clear of a corner (§6, fig. 6.1); the arrival tolerance; the walls inside the
+        end-stops."""
+        s, P = self.settings, self.plane
+        self.u_lim = s.input_limit
+        self.rate_max = {}
+        for a in self.axes:
+            if s.rate_limit == "auto":
+                r = cfg.axes[a].max_acceleration * self.dt / abs(self.gain[a])
+            else:
+                r = s.rate_limit
+            self.rate_max[a] = min(float(r), 2.0 * self.u_lim)
+        self.step_distance = np.array([cfg.axes[a].max_velocity * self.dt for a in P])
+        self.backoff = np.array([0.5 * abs(self.gain[a]) * self.u_lim * self.dt
+                                 + s.backoff_counts * self.upc[a] for a in P])
+        self.tolerance = np.array([s.arrive_tolerance_counts * self.upc[a] for a in P])
+        em = s.endstop_margin_counts
+        lo = np.array([self.to_units[a](cfg.axes[a].counts_min + em) for a in P])
+        hi = np.array([self.to_units[a](cfg.axes[a].counts_max - em) for a in P])
+        if np.any(lo >= hi):
+            raise InvalidConfig("mpc: endstop_margin_counts leaves no range on some axis")
+        self.axis_box = np.stack([lo, hi])
+        self.obstacle_rows = s.corridor_rows
+
+    def _clear_route(self) -> None:
+        """No route yet: hold where the first reading says, every input at zero."""
         self.waypoints: np.ndarray | None = None
         self.corridors: Corridors | None = None
         self.leg = 0
@@ -243,19 +212,17 @@ class PlaneController:
         self._since_good = 0
 
     def _build_mpc(self, rows: int) -> None:
-        """Set PIQP up for a problem shape: ``rows`` obstacle half-planes per step.
+        """Set PIQP up for a problem shape (§5): ``rows`` obstacle half-planes per step,
+        plus two walls per axis (:class:`~.mpc.PlaneMPC`'s ``rows_per_step``).
 
         Called at start-up and by :meth:`set_route` when a field needs fewer (or more)
         rows than the shape in use; every other step only updates vectors.
         """
         if rows == self._rows_in_use:
             return
-        from dataclasses import replace
-
         P = self.plane
-        self.settings = replace(self.settings, corridor_rows=rows + 2 * len(P))
         self.mpc = PlaneMPC([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
-                             for a in P], self.settings, self.step_distance,
+                             for a in P], self.settings, rows + 2 * len(P), self.step_distance,
                             np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
                             np.array([self.rate_max[a] for a in P]))
         self._rows_in_use = rows

@@ -57,6 +57,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shovel.config.errors import InvalidConfig
+from shovel.config.settings import MPCConfig
 
 E = math.e
 #: the report's weight functions (§7.4) as a rule for element i = 0..Np-1, last prediction
@@ -71,9 +72,10 @@ WEIGHT_PRESETS = {
     "W7": lambda i, n: 1.0 / (i + 1),
     "W8": lambda i, n: 1.0 if i in (0, n - 1) else 0.0,
 }
-COSTS = ("l1", "l2")
 #: soft-constraint slack variables at most (one per step for Np <= 5, else per block)
 SLACK_BLOCKS = 5
+#: PIQP's absolute and relative tolerances
+PIQP_EPS_ABS = PIQP_EPS_REL = 1e-7
 
 
 def horizon_weights(spec: str | list[float] | np.ndarray, horizon: int) -> np.ndarray:
@@ -113,44 +115,18 @@ def parse_weights(text: str) -> str | list[float]:
                             f"numbers") from None
 
 
-@dataclass(frozen=True)
-class MPCSettings:
-    """Shape and tuning of the problem (defaults: App. C, Np = Nc = 5, W1, l2)."""
+def check_shape(settings: MPCConfig) -> None:
+    """:class:`InvalidConfig` unless ``Nc <= Np`` and the weights fit the horizon (§7.4);
+    every other setting is checked as ``[mpc]`` is read (:class:`MPCConfig`)."""
+    if not settings.control_horizon <= settings.horizon:
+        raise InvalidConfig(f"mpc: control_horizon must be an integer in 1 .. horizon "
+                            f"({settings.horizon}), got {settings.control_horizon!r}")
+    horizon_weights(_weights(settings), settings.horizon)
 
-    horizon: int = 5
-    control_horizon: int = 5
-    weights: str | tuple[float, ...] = "W1"
-    cost: str = "l2"
-    input_weight: float = 1e-3
-    rate_weight: float = 1e-2
-    slack_weight: float = 1e5       # linear (exact-penalty) weight per unit of violation
-    slack_quadratic: float = 1e4
-    corridor_rows: int = 8 + 4      # rows per predicted step (obstacles + walls)
-    max_iter: int = 60
-    eps_abs: float = 1e-7
-    eps_rel: float = 1e-7
 
-    def check(self) -> None:
-        if not isinstance(self.horizon, int) or not 1 <= self.horizon <= 500:
-            raise InvalidConfig(f"mpc: horizon must be an integer in 1 .. 500, got "
-                                f"{self.horizon!r}")
-        if not isinstance(self.control_horizon, int) or \
-                not 1 <= self.control_horizon <= self.horizon:
-            raise InvalidConfig(f"mpc: control_horizon must be an integer in 1 .. horizon "
-                                f"({self.horizon}), got {self.control_horizon!r}")
-        if self.cost not in COSTS:
-            raise InvalidConfig(f"mpc: cost must be 'l1' or 'l2', got {self.cost!r}")
-        for k in ("input_weight", "rate_weight", "slack_weight", "slack_quadratic",
-                  "eps_abs", "eps_rel"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or \
-                    not math.isfinite(v) or v < 0:
-                raise InvalidConfig(f"mpc: {k} must be a number >= 0, got {v!r}")
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise InvalidConfig(f"mpc: max_iter must be an integer >= 1, got "
-                                f"{self.max_iter!r}")
-        horizon_weights(self.weights if isinstance(self.weights, str) else
-                        list(self.weights), self.horizon)
+def _weights(settings: MPCConfig) -> str | list[float]:
+    w = settings.weights
+    return w if isinstance(w, str) else list(w)
 
 
 @dataclass
@@ -188,15 +164,19 @@ def prediction_matrices(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray, horizon:
 
 
 class PlaneMPC:
-    """The condensed MPC QP of the plane axes, set up once and updated every step.
+    """The condensed MPC QP of the plane axes, set up once and updated every step (§5).
 
     Parameters
     ----------
-    filters_models
+    augmented
         Per plane axis the augmented discrete model ``(Az, Bz, Cz)`` of the estimator
         (outputs in plane units).
     settings
-        :class:`MPCSettings`.
+        The ``[mpc]`` settings (:class:`~shovel.config.settings.MPCConfig`): horizons,
+        weights, cost, input, rate and slack weights, PIQP's iteration budget.
+    rows_per_step
+        Corridor rows of the QP per predicted step: the ``[mpc] corridor_rows`` obstacle
+        half-planes in use plus the walls (two per axis). Fixes the shape of ``G``.
     sigma
         ``(d,)`` distance per step at maximum velocity per axis (error normalization).
     u_min, u_max, rate_max
@@ -204,107 +184,140 @@ class PlaneMPC:
     """
 
     def __init__(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-                 settings: MPCSettings, sigma: np.ndarray, u_min: np.ndarray,
-                 u_max: np.ndarray, rate_max: np.ndarray) -> None:
-        import piqp
-
-        settings.check()
-        self.settings = s = settings
-        self.d = d = len(augmented)
-        self.Np, self.Nc = Np, Nc = s.horizon, s.control_horizon
-        self.R = R = s.corridor_rows
-        self.l1 = s.cost == "l1"
+                 settings: MPCConfig, rows_per_step: int, sigma: np.ndarray,
+                 u_min: np.ndarray, u_max: np.ndarray, rate_max: np.ndarray) -> None:
+        check_shape(settings)
+        self.settings = settings
+        self.d = len(augmented)
+        self.Np, self.Nc = settings.horizon, settings.control_horizon
+        self.R = rows_per_step
+        self.l1 = settings.cost == "l1"
         self.sigma = np.asarray(sigma, dtype=float)
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
         self.rate_max = np.asarray(rate_max, float)
-        w = s.weights if isinstance(s.weights, str) else list(s.weights)
-        self.w = horizon_weights(w, Np)                                   # (Np,) time order
+        self._predictions(augmented)
+        self._layout()
+        self._constraint_rows()
+        if self.l1:
+            self._l1_cost()
+        else:
+            self._l2_cost()
+        self._bounds()
+        self._setup_piqp()
+
+    def _predictions(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                     ) -> None:
+        """The condensed predictions ``Y_a = F_a z_a + Gamma_a U_a`` per axis (§5, move
+        blocking after ``Nc``) and the weights of the predicted steps (§7.4)."""
+        Np, Nc = self.Np, self.Nc
+        self.w = horizon_weights(_weights(self.settings), Np)            # (Np,) time order
         mats = [prediction_matrices(Az, Bz, Cz, Np, Nc) for Az, Bz, Cz in augmented]
         self.F = [m[0] for m in mats]
         self.Gam = np.stack([m[1] for m in mats])                         # (d, Np, Nc)
         # blocking multiplicity of each free input over the horizon
         self.mult = np.bincount(np.minimum(np.arange(Np), Nc - 1), minlength=Nc).astype(float)
+        self.Dm = np.eye(Nc) - np.eye(Nc, k=-1)                           # rate differences
 
-        # variable layout
+    def _layout(self) -> None:
+        """Where everything sits: the decision vector ``v = [U | s | t | e | g]`` (module
+        docstring) and the rows of ``G``: rate (d Nc) | corridor (Np R) | l1 abs rows."""
+        d, Np, Nc = self.d, self.Np, self.Nc
         # soft-constraint slacks: one per predicted step up to SLACK_BLOCKS, beyond that
         # one per block of consecutive steps (keeps the dense problem small for long Np)
-        nS = min(Np, SLACK_BLOCKS)
+        self.nS = nS = min(Np, SLACK_BLOCKS)
         self.block = (np.arange(Np) * nS) // Np                            # step -> slack
         # l1: tracking slacks only where the weight is not zero (W1: 2 of Np steps)
         self.tracked = np.flatnonzero(self.w > 0)
-        Kw = self.tracked.size
         nU = d * Nc
-        nT, nE, nG = (d * Kw, d * Nc, d * Nc) if self.l1 else (0, 0, 0)
+        nT, nE, nG = (d * self.tracked.size, d * Nc, d * Nc) if self.l1 else (0, 0, 0)
+        self.nU, self.nT, self.nE, self.nG = nU, nT, nE, nG
         self.iU, self.iS = 0, nU
         self.iT, self.iE = nU + nS, nU + nS + nT
         self.iG = self.iE + nE
-        self.n = n = self.iG + nG
-
-        # rows: rate (d Nc, double-sided) | corridor (Np R) | l1 abs rows
+        self.n = self.iG + nG
         self.r_rate = 0
         self.r_corr = d * Nc
-        self.r_abs = self.r_corr + Np * R
-        m = self.r_abs + (2 * (nT + nE + nG) if self.l1 else 0)
-        self.m = m
-        G = np.zeros((m, n))
-        Dm = np.eye(Nc) - np.eye(Nc, k=-1)                                # rate differences
-        for a in range(d):
-            cols = slice(a * Nc, (a + 1) * Nc)
-            G[a * Nc:(a + 1) * Nc, cols] = Dm
-        # corridor rows: slack column fixed, input part filled by set_corridor
-        for j in range(Np):
+        self.r_abs = self.r_corr + Np * self.R
+        self.m = self.r_abs + (2 * (nT + nE + nG) if self.l1 else 0)
+
+    def _constraint_rows(self) -> None:
+        """The fixed part of ``G``: the input-rate rows and the corridor rows' slack column
+        (their input part is :meth:`set_corridor`'s)."""
+        G = np.zeros((self.m, self.n))
+        Nc, R = self.Nc, self.R
+        for a in range(self.d):
+            G[a * Nc:(a + 1) * Nc, a * Nc:(a + 1) * Nc] = self.Dm
+        for j in range(self.Np):
             G[self.r_corr + j * R: self.r_corr + (j + 1) * R, self.iS + self.block[j]] = -1.0
-        P = np.zeros((n, n))
-        c0 = np.zeros(n)
+        self.G = G
+        self.P = np.zeros((self.n, self.n))
+        self.c0 = np.zeros(self.n)
+
+    def _l1_cost(self) -> None:
+        """The report's ``min W . |R - Y(U)|`` (§7.1) as a linear program: ``|.|`` by
+        slacks ``-t <= e <= t`` for the tracking error, the input and its rate."""
+        s, G, d, Nc = self.settings, self.G, self.d, self.Nc
+        Kw = self.tracked.size
+        r = self.r_abs
+        for a in range(d):
+            Ga = self.Gam[a][self.tracked] / self.sigma[a]
+            for sign in (1.0, -1.0):                                  # tracking
+                G[r:r + Kw, a * Nc:(a + 1) * Nc] = sign * Ga
+                G[r:r + Kw, self.iT + a * Kw: self.iT + (a + 1) * Kw] = -np.eye(Kw)
+                r += Kw
+        for base in (self.iE, self.iG):
+            for a in range(d):
+                blk = np.eye(Nc) if base == self.iE else self.Dm
+                for sign in (1.0, -1.0):
+                    G[r:r + Nc, a * Nc:(a + 1) * Nc] = sign * blk
+                    G[r:r + Nc, base + a * Nc: base + (a + 1) * Nc] = -np.eye(Nc)
+                    r += Nc
         ws = np.repeat(self.w[None, :], d, axis=0)                        # (d, Np)
-        if self.l1:
-            r = self.r_abs
-            for a in range(d):
-                Ga = self.Gam[a][self.tracked] / self.sigma[a]
-                for sign in (1.0, -1.0):                                  # tracking
-                    G[r:r + Kw, a * Nc:(a + 1) * Nc] = sign * Ga
-                    G[r:r + Kw, self.iT + a * Kw: self.iT + (a + 1) * Kw] = -np.eye(Kw)
-                    r += Kw
-            for base in (self.iE, self.iG):
-                for a in range(d):
-                    blk = np.eye(Nc) if base == self.iE else Dm
-                    for sign in (1.0, -1.0):
-                        G[r:r + Nc, a * Nc:(a + 1) * Nc] = sign * blk
-                        G[r:r + Nc, base + a * Nc: base + (a + 1) * Nc] = -np.eye(Nc)
-                        r += Nc
-            c0[self.iT:self.iT + nT] = ws[:, self.tracked].ravel()
-            c0[self.iE:self.iE + nE] = s.input_weight * np.tile(self.mult, d)
-            c0[self.iG:self.iG + nG] = s.rate_weight
-            c0[self.iS:self.iS + nS] = s.slack_weight
-            P[np.arange(n), np.arange(n)] = 0.0
-        else:
-            for a in range(d):
-                Ga = self.Gam[a] / self.sigma[a]
-                cols = slice(a * Nc, (a + 1) * Nc)
-                P[cols, cols] = 2.0 * (Ga.T * self.w) @ Ga \
-                    + 2.0 * s.input_weight * np.diag(self.mult) \
-                    + 2.0 * s.rate_weight * Dm.T @ Dm
-            P[self.iS:self.iS + nS, self.iS:self.iS + nS] = 2.0 * s.slack_quadratic * np.eye(nS)
-            c0[self.iS:self.iS + nS] = s.slack_weight
-        self.P, self.c0, self.G = P, c0, np.asfortranarray(G)
-        self.Dm = Dm
-        self.h_l = np.full(m, -np.inf)
-        self.h_u = np.zeros(m)
-        self.x_l = np.full(n, 0.0)
-        self.x_u = np.full(n, np.inf)
-        self.x_l[:nU] = np.repeat(self.u_min, Nc)
-        self.x_u[:nU] = np.repeat(self.u_max, Nc)
-        # a first, neutral corridor (no rows binding) so setup has valid data
+        c0 = self.c0
+        c0[self.iT:self.iT + self.nT] = ws[:, self.tracked].ravel()
+        c0[self.iE:self.iE + self.nE] = s.input_weight * np.tile(self.mult, d)
+        c0[self.iG:self.iG + self.nG] = s.rate_weight
+        c0[self.iS:self.iS + self.nS] = s.slack_weight
+
+    def _l2_cost(self) -> None:
+        """The quadratic cost (default): weighted tracking errors in steps of travel, the
+        input (on ``u + d``) and its rate, and the slacks linearly and quadratically."""
+        s, P, Nc, nS = self.settings, self.P, self.Nc, self.nS
+        for a in range(self.d):
+            Ga = self.Gam[a] / self.sigma[a]
+            cols = slice(a * Nc, (a + 1) * Nc)
+            P[cols, cols] = 2.0 * (Ga.T * self.w) @ Ga \
+                + 2.0 * s.input_weight * np.diag(self.mult) \
+                + 2.0 * s.rate_weight * self.Dm.T @ self.Dm
+        P[self.iS:self.iS + nS, self.iS:self.iS + nS] = 2.0 * s.slack_quadratic * np.eye(nS)
+        self.c0[self.iS:self.iS + nS] = s.slack_weight
+
+    def _bounds(self) -> None:
+        """The row and variable bounds: hard input bounds, non-negative slacks, and a
+        first, neutral corridor (no row binding) so the set-up has valid data."""
+        self.h_l = np.full(self.m, -np.inf)
+        self.h_u = np.zeros(self.m)
+        self.x_l = np.full(self.n, 0.0)
+        self.x_u = np.full(self.n, np.inf)
+        self.x_l[:self.nU] = np.repeat(self.u_min, self.Nc)
+        self.x_u[:self.nU] = np.repeat(self.u_max, self.Nc)
         self.h_u[self.r_corr:self.r_abs] = 1e6
         self._corr_key: tuple | None = None
-        self._normals = np.zeros((Np, R, d))
+        self._normals = np.zeros((self.Np, self.R, self.d))
+
+    def _setup_piqp(self) -> None:
+        """PIQP's dense solver, set up once with these arrays; every step ``update()``s the
+        vectors (and ``G`` on a new corridor) in place: same shapes, allocation free."""
+        import piqp
+
+        self.G = np.asfortranarray(self.G)
         self.solver = piqp.DenseSolver()
         st = self.solver.settings
         st.verbose = False
-        st.max_iter = s.max_iter
-        st.eps_abs, st.eps_rel = s.eps_abs, s.eps_rel
+        st.max_iter = self.settings.max_iter
+        st.eps_abs, st.eps_rel = PIQP_EPS_ABS, PIQP_EPS_REL
         st.compute_timings = False
-        self._set_rate_bounds(np.zeros(d))
+        self._set_rate_bounds(np.zeros(self.d))
         self.solver.setup(self.P, self.c0.copy(), None, None, self.G, self.h_l, self.h_u,
                           self.x_l, self.x_u)
         self._solved_ok = piqp.PIQP_SOLVED
