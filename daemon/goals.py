@@ -20,7 +20,6 @@ Only then is the plan handed to the loop, which starts ``moving``.
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import re
@@ -40,6 +39,7 @@ from shovel.config.errors import (
     PlanningTimeout,
     ShovelError,
 )
+from shovel.config.validate import positive
 
 GOAL_KEYS = {"target", "field", "radius", "turn"}
 TURNS = ("circle", "ellipse")
@@ -52,18 +52,6 @@ class GoalRequest:
     field: Any            # a Field, or None: keep the daemon's current field
     radius: float | None  # None: the configured default
     turn: str | None
-
-
-def _finite(v: Any, what: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InvalidGoal(f"{what} must be a number, got {type(v).__name__}")
-    try:
-        f = float(v)
-    except OverflowError:
-        raise InvalidGoal(f"{what} is too large") from None
-    if not math.isfinite(f):
-        raise InvalidGoal(f"{what} must be finite, got {v!r}")
-    return f
 
 
 def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
@@ -111,9 +99,7 @@ def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
         raise InvalidField(f"the field is {field.dim}-D, the rig's plane {dim}-D")
     radius = None
     if obj.get("radius") is not None:
-        radius = _finite(obj["radius"], "radius")
-        if radius < 0:
-            raise InvalidGoal(f"radius must be >= 0, got {radius:g}")
+        radius = positive(obj["radius"], "radius", allow_zero=True, error=InvalidGoal)
     turn = obj.get("turn")
     if turn is not None and turn not in TURNS:
         raise InvalidGoal(f"turn must be one of {', '.join(TURNS)}")

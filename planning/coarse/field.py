@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from shovel.config.errors import GoalInObstacle, InvalidField, OutOfBounds, StartInObstacle
-from shovel.config.validate import short_repr
+from shovel.config.validate import number, short_repr
 
 AXIS_NAMES = ("x", "y", "z")
 _TOP_KEYS = {"name", "bounds", "obstacles", "start", "goal", "description"}
@@ -108,10 +108,6 @@ class Field:
         return out
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _keys(keys: list[str]) -> str:
     return short_repr(", ".join(k[:40] for k in keys[:10]), 200)
 
@@ -125,19 +121,8 @@ def _vector(v: Any, dim: int | None, where: str) -> np.ndarray:
         raise InvalidField(f"{where}: expected {dim} numbers, got {len(v)}")
     if len(v) not in (2, 3):
         raise InvalidField(f"{where}: expected 2 or 3 numbers, got {len(v)}")
-    for k, x in enumerate(v):
-        if not _is_number(x):
-            raise InvalidField(f"{where}: element {k} is not a number ({short_repr(x)})")
-        try:
-            fx = float(x)
-        except OverflowError:
-            raise InvalidField(f"{where}: element {k} is too large") from None
-        if not math.isfinite(fx):
-            raise InvalidField(f"{where}: element {k} is not finite ({x!r})")
-        if abs(fx) > MAX_COORDINATE:
-            raise InvalidField(f"{where}: element {k} ({fx:g}) exceeds the largest coordinate "
-                               f"magnitude, {MAX_COORDINATE:g}")
-    return np.asarray([float(x) for x in v], dtype=float)
+    return np.asarray([number(x, f"{where}: element {k}", cap=MAX_COORDINATE,
+                              error=InvalidField) for k, x in enumerate(v)], dtype=float)
 
 
 def _point(v: Any, dim: int, source: str, what: str) -> np.ndarray:
