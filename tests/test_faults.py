@@ -31,14 +31,14 @@ from shovel.daemon.spawn import DaemonProcess
 
 CFG = load_config()
 STEP = CFG.step
-SAFETY = CFG.section("driver")
-MAX_FALLBACK = int(CFG.section("daemon").get("max_fallback_cycles", 10))
+SAFETY = CFG.driver.safety
+MAX_FALLBACK = CFG.daemon.max_fallback_cycles
 #: fault injected -> (fault kind, most cycles from the injection to the fault)
 EXPECTED = {
     "disconnect": ("link_lost", 1),
     "jump": ("encoder_jump", 1),
-    "stale": ("stale_reading", math.ceil(SAFETY["max_age_s"] / STEP) + 1),
-    "stuck": ("axis_stalled", math.ceil(SAFETY["stall_time_s"] / STEP) + 2),
+    "stale": ("stale_reading", math.ceil(SAFETY.max_age_s / STEP) + 1),
+    "stuck": ("axis_stalled", math.ceil(SAFETY.stall_time_s / STEP) + 2),
     "solver": ("solver_failed", MAX_FALLBACK + 1),
 }
 #: at 0.03 s a cycle, the states that must arrive in a second even on a busy machine
@@ -178,7 +178,7 @@ def test_sigkill_mid_move_leaves_every_cycle_up_to_the_last_chunk(tmp_path):
     assert finalized == [False]
     cycles = [x.data["cycle"] for x in msgs if x.topic == "/state"]
     assert_every_cycle(cycles)
-    flush = float(CFG.section("log").get("flush_interval", 0.25))
+    flush = CFG.log.flush_interval
     assert cycles[-1] >= last - math.ceil(2 * flush / STEP) - 2, (cycles[-1], last)
     assert any(x.data.get("event") == "accepted" for x in msgs if x.topic == "/goal")
 

@@ -332,7 +332,8 @@ def test_three_axis_rig_extends_the_default():
     base, rig3d = load_config(), load_config(CONFIG_DIR / "rig3d.toml")
     assert rig3d.plane == ("shoulder", "z", "elbow")
     assert rig3d.axes == base.axes and rig3d.step == base.step
-    assert rig3d.sections.keys() == base.sections.keys()
+    for table in ("limits", "driver", "daemon", "log", "bus", "mpc", "ident"):
+        assert getattr(rig3d, table) == getattr(base, table), table   # inherited whole
     assert rig3d.field_path.name == "truck-3d.json"
     assert load_field(rig3d.field_path).dim == 3
 
