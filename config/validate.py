@@ -76,12 +76,14 @@ def _bounds(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool,
 
 def number(v: Any, what: str, *, lo: float | None = None, hi: float | None = None,
            lo_open: bool = False, hi_open: bool = False, cap: float | None = None,
-           unit: str = "", error: type[ShovelError] = InvalidConfig) -> float:
+           cap_name: str = "magnitude", unit: str = "",
+           error: type[ShovelError] = InvalidConfig) -> float:
     """``v`` as a float: a real number (not a bool), finite, of magnitude at most ``cap``
     and within ``lo .. hi`` (each end closed unless ``lo_open``/``hi_open``).
 
     ``what`` names the value in the message (``"rig.toml: [daemon] settle_time"``,
-    ``"f.json: obstacle 3: min: element 1"``); ``unit`` follows the bounds in it.
+    ``"f.json: obstacle 3: min: element 1"``); ``unit`` follows the bounds in it and
+    ``cap_name`` says what the cap is (``"coordinate magnitude"``).
     """
     rng = _bounds(lo, hi, lo_open, hi_open, f" {unit}" if unit else "")
     need = f"; it must be a number {rng}" if rng else ""
@@ -94,7 +96,7 @@ def number(v: Any, what: str, *, lo: float | None = None, hi: float | None = Non
     if not math.isfinite(f):
         raise error(f"{what} is not finite ({short_repr(v)}){need}")
     if cap is not None and abs(f) > cap:
-        raise error(f"{what} ({f:g}) exceeds the largest magnitude, {cap:g}")
+        raise error(f"{what} ({f:g}) exceeds the largest {cap_name}, {cap:g}")
     if (lo is not None and (f <= lo if lo_open else f < lo)) or \
             (hi is not None and (f >= hi if hi_open else f > hi)):
         raise error(f"{what} must be a number {rng}, got {f:g}")

@@ -122,7 +122,8 @@ def _vector(v: Any, dim: int | None, where: str) -> np.ndarray:
     if len(v) not in (2, 3):
         raise InvalidField(f"{where}: expected 2 or 3 numbers, got {len(v)}")
     return np.asarray([number(x, f"{where}: element {k}", cap=MAX_COORDINATE,
-                              error=InvalidField) for k, x in enumerate(v)], dtype=float)
+                              cap_name="coordinate magnitude", error=InvalidField)
+                       for k, x in enumerate(v)], dtype=float)
 
 
 def _point(v: Any, dim: int, source: str, what: str) -> np.ndarray:
