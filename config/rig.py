@@ -172,7 +172,7 @@ def _axes(tbl: Any, where: str) -> dict[str, AxisConfig]:
 def parse_config(data: dict, path: Path) -> RigConfig:
     """The rig configuration from the decoded file ``data`` (read from ``path``)."""
     where = str(path)
-    refuse_unknown(data, list(TABLES), where, "table")
+    refuse_unknown(data, list(TABLES), where, "table(s)")
     t = {k: read_table(cls, data.get(k, {}), f"{where}: [{k}]")
          for k, cls in TABLES.items() if cls is not None}
     axes = _axes(data.get("axes", {}), where)
@@ -180,6 +180,9 @@ def parse_config(data: dict, path: Path) -> RigConfig:
     for ax in plane:
         if ax not in axes:
             raise InvalidConfig(f"{where}: plane axis {ax!r} has no [axes.{ax}] table")
+    channels = data.get("driver", {}).get("can", {}).get("channels", {})
+    refuse_unknown(channels, list(axes), f"{where}: [driver.can.channels]",
+                   "axis name(s)")
     fp = t["field"].path
     return RigConfig(path=path, name=t["rig"].name, step=t["rig"].step, plane=plane,
                      axes=axes, models_path=(path.parent / t["models"].path).resolve(),

@@ -535,7 +535,7 @@ def ident_table(tbl: Any, where: str, axes: tuple[str, ...]) -> IdentSettings:
              for a in axes if a in rest}
     tables = [str(k) for k, v in rest.items() if isinstance(v, Mapping)]
     if tables:
-        raise InvalidConfig(f"{sub_where(where, short_repr(tables[0]))}: no such axis "
+        raise InvalidConfig(f"{sub_where(where, tables[0][:40])}: no such axis "
                             f"(axes: {', '.join(axes)})")
     return read_table(IdentSettings, rest, where, gains=gains)
 

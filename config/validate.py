@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Callable, Mapping
-from dataclasses import MISSING, field, fields, replace
+from dataclasses import MISSING, field, fields, is_dataclass, replace
 from functools import partial
 from pathlib import Path
 from typing import Any, TypeVar
@@ -207,21 +207,24 @@ def flat(cls: type) -> Any:
     return field(default_factory=cls, metadata={"flat": cls})
 
 
-def _keys(cls: type) -> list[str]:
-    """The keys a table of ``cls`` may hold, in the order of its fields."""
+def _keys(cls: type, given: Mapping[str, Any] | None = None) -> list[str]:
+    """The keys a table of ``cls`` may hold (all but the ``given`` fields), in the order
+    of its fields."""
     out: list[str] = []
     for f in fields(cls):
-        out += _keys(f.metadata["flat"]) if "flat" in f.metadata else [f.name]
+        if f.init and f.name not in (given or {}):
+            out += _keys(f.metadata["flat"]) if "flat" in f.metadata else [f.name]
     return out
 
 
 def refuse_unknown(table: Mapping, allowed: list[str], where: str,
-                   what: str = "setting") -> None:
-    """:class:`InvalidConfig` naming every key of ``table`` not in ``allowed``."""
+                   what: str = "setting(s)") -> None:
+    """:class:`InvalidConfig` naming every key of ``table`` not in ``allowed`` (``what``
+    they are) and listing the allowed ones."""
     unknown = sorted(str(k) for k in table if k not in allowed)
     if unknown:
-        raise InvalidConfig(f"{where}: unknown {what}(s) {short_repr(', '.join(unknown), 200)};"
-                            f" allowed: {', '.join(allowed)}")
+        raise InvalidConfig(f"{where}: unknown {what} {short_repr(', '.join(unknown), 200)}; "
+                            f"allowed: {', '.join(allowed)}")
 
 
 def sub_where(where: str, name: str) -> str:
@@ -245,7 +248,7 @@ def read_table(cls: type[T], tbl: Any, where: str, *, base: T | None = None,
         :class:`InvalidConfig` naming ``where`` and the key otherwise).
     where
         What the table is, for messages: ``"config/rig.toml: [daemon]"``, or
-        ``"mpc"`` for keyword overrides.
+        ``"[mpc]"`` for keyword overrides.
     base
         Settings the keys of ``tbl`` override (``dataclasses.replace`` with checked
         values); without it the fields not in ``tbl`` take their defaults, and a field
@@ -258,10 +261,9 @@ def read_table(cls: type[T], tbl: Any, where: str, *, base: T | None = None,
     """
     if not isinstance(tbl, Mapping):
         raise InvalidConfig(f"{where} must be a table, got {short_repr(tbl)}")
+    refuse_unknown(tbl, _keys(cls, given), where)
     mine = [f for f in fields(cls) if f.init and f.name not in given]
-    refuse_unknown(tbl, [k for f in mine for k in (_keys(f.metadata["flat"])
-                                                   if "flat" in f.metadata else [f.name])],
-                   where)
+    mine.sort(key=lambda f: "flat" not in f.metadata)    # a sub-table inherits these
     values: dict[str, Any] = {}
     for f in mine:
         if "flat" in f.metadata:
@@ -297,6 +299,8 @@ def as_table(obj: Any) -> dict[str, Any]:
             out.update(as_table(v))
         elif "table" in f.metadata:
             out[f.name] = as_table(v)
+        elif isinstance(v, Mapping):     # e.g. the CAN channels: a table of tables
+            out[f.name] = {k: as_table(x) if is_dataclass(x) else x for k, x in v.items()}
         elif v is not None:
             out[f.name] = v
     return out

@@ -138,7 +138,7 @@ def driver_settings(cfg: RigConfig, kind: str, **overrides: Any) -> Any:
     then the keyword arguments of the driver (``None``: unset), checked by the same reader
     (:func:`~shovel.config.validate.read_table`)."""
     given = {k: v for k, v in overrides.items() if v is not None}
-    return read_table(type(cfg.driver.backend(kind)), given, f"{kind} driver",
+    return read_table(type(cfg.driver.backend(kind)), given, f"[driver.{kind}]",
                       base=cfg.driver.backend(kind))
 
 

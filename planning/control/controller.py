@@ -70,7 +70,7 @@ def mpc_settings(cfg: RigConfig, **overrides: Any) -> MPCConfig:
     prediction horizon (``--horizon 3`` alone gives Np = Nc = 3).
     """
     given = {k: v for k, v in overrides.items() if v is not None}
-    s = read_table(MPCConfig, given, "mpc", base=cfg.mpc)
+    s = read_table(MPCConfig, given, "[mpc]", base=cfg.mpc)
     if "control_horizon" not in given:
         s = replace(s, control_horizon=min(s.control_horizon, s.horizon))
     return s

@@ -119,7 +119,7 @@ def check_shape(settings: MPCConfig) -> None:
     """:class:`InvalidConfig` unless ``Nc <= Np`` and the weights fit the horizon (§7.4);
     every other setting is checked as ``[mpc]`` is read (:class:`MPCConfig`)."""
     if not settings.control_horizon <= settings.horizon:
-        raise InvalidConfig(f"mpc: control_horizon must be an integer in 1 .. horizon "
+        raise InvalidConfig(f"[mpc] control_horizon must be an integer in 1 .. horizon "
                             f"({settings.horizon}), got {settings.control_horizon!r}")
     horizon_weights(_weights(settings), settings.horizon)
 
