@@ -6,22 +6,22 @@ table into its class, refusing an unknown key. Keyword overrides (the command li
 ``PlaneController(cfg, horizon=3)``, ``make_driver(cfg, clock="stepped")``) go through
 the same reader with ``base=`` the configured settings, so they are checked alike.
 
-========================  =====================  ============================================
-table                     class                  read by
-========================  =====================  ============================================
-``[driver]``              :class:`DriverConfig`  drivers/registry.py, drivers/base.py
-  its safety keys         :class:`SafetyConfig`  drivers/base.py (the shared safety layer)
-``[driver.loopback]``     :class:`LoopbackConfig` drivers/loopback.py
-``[driver.serial]``       :class:`SerialConfig`  drivers/rt100_serial.py
-``[driver.can]``          :class:`CANConfig`     drivers/can_io.py
-``[driver.can.channels]`` :class:`CANChannel`    (one per axis)
-``[daemon]``              :class:`DaemonConfig`  daemon/daemon.py, daemon/cli/ident.py
-``[log]``                 :class:`LogConfig`     daemon/daemon.py (the MCAP logger)
-``[bus]``                 :class:`BusConfig`     daemon/daemon.py (Zenoh)
-``[mpc]``                 :class:`MPCConfig`     planning/control/controller.py, mpc.py
-``[ident]``               :class:`IdentSettings` ident/ (with ``[ident.AXIS]``
-                                                 :class:`AxisGains`)
-========================  =====================  ============================================
+=========================  =======================  =========================================
+table                      class                    read by
+=========================  =======================  =========================================
+``[driver]``               :class:`DriverConfig`    drivers/registry.py, drivers/base.py
+  its own keys             :class:`SafetyConfig`    drivers/base.py (the shared safety layer)
+``[driver.loopback]``      :class:`LoopbackConfig`  drivers/loopback.py
+``[driver.serial]``        :class:`SerialConfig`    drivers/rt100_serial.py
+``[driver.can]``           :class:`CANConfig`       drivers/can_io.py
+``[driver.can.channels]``  :class:`CANChannel`      drivers/can_io.py (one per axis)
+``[daemon]``               :class:`DaemonConfig`    daemon/daemon.py, daemon/cli/ident.py
+``[log]``                  :class:`LogConfig`       daemon/daemon.py (the MCAP logger)
+``[bus]``                  :class:`BusConfig`       daemon/daemon.py (Zenoh)
+``[mpc]``                  :class:`MPCConfig`       planning/control/controller.py, mpc.py
+``[ident]``                :class:`IdentSettings`   ident/ (via ``ident_settings``)
+``[ident.AXIS]``           :class:`AxisGains`       ident/experiment.py (the controller C)
+=========================  =======================  =========================================
 """
 
 from __future__ import annotations

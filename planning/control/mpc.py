@@ -30,7 +30,9 @@ estimated disturbance, so weighting it does not cost offset (§ estimator).
 
 Constraints: input bounds (variable bounds, hard), input-rate bounds (hard, double-sided
 rows), and per predicted step ``j`` the corridor rows ``a_jk . y_j - s_j <= b_jk`` (soft:
-obstacles, field bounds and axis end-stops), so the problem is always feasible.
+obstacles, field bounds and axis end-stops), so the problem is always feasible. There are
+``rows_per_step`` of them (``R``): the ``[mpc] corridor_rows`` obstacle half-planes in use
+plus two walls per axis; ``R`` fixes the shape of the problem.
 
 What is fixed and what is updated: ``P``, the rate rows of ``G`` and the variable bounds
 are built once per problem shape; every step updates ``c``, ``h_l``, ``h_u``; the corridor
