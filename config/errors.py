@@ -12,6 +12,7 @@ The tree (codes in brackets)::
     ShovelError [error]
      ├── InvalidConfig [invalid_config]
      ├── OutputError [output_error]
+     ├── Unsupported [unsupported]
      ├── PlanningError
      │    ├── InvalidField [invalid_field]
      │    ├── StartInObstacle [start_in_obstacle]
@@ -74,6 +75,13 @@ class OutputError(ShovelError):
     """An output file (a plot, a log, a table) cannot be written."""
 
     code = "output_error"
+
+
+class Unsupported(ShovelError):
+    """An optional capability this back end (or controller) does not have: fault injection,
+    a stepped clock, a solver that can be starved (``Driver.inject``, ``Driver.advance``)."""
+
+    code = "unsupported"
 
 
 # -- coarse planning (report §4, §8) ------------------------------------------------------

@@ -202,7 +202,7 @@ class Daemon:
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
                       "driver": getattr(self.driver, "kind", type(self.driver).__name__)})
-        kinds = ["goal", "field", "cmd"] + (["sim"] if hasattr(self.driver, "inject") else [])
+        kinds = ["goal", "field", "cmd"] + (["sim"] if self.driver.injectable else [])
         self.bus = DaemonBus(self.s.rig, self.handle, listen=self.s.listen,
                              connect=self.s.connect, kinds=kinds,
                              max_request_bytes=self.cfg.limits.max_request_bytes,

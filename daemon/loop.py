@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from shovel.config.errors import Unsupported
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode, Verdict
 
 
@@ -181,7 +182,8 @@ class ControlLoop:
         An opened-on-:meth:`start` :class:`~shovel.drivers.base.Driver`.
     controller
         A :class:`~shovel.planning.control.controller.PlaneController`-like object: ``set_plan``,
-        ``hold``, ``reset``, ``step(counts, dt) -> ControlStep``.
+        ``hold``, ``reset``, ``step(counts, dt) -> ControlStep`` and ``limit_solver(max_iter)``
+        (fault injection; may raise :class:`~shovel.config.errors.Unsupported`).
     lifecycle
         The state machine (tolerance, settle time).
     publish_state, publish_fault
@@ -234,7 +236,7 @@ class ControlLoop:
         self.max_fallback_cycles = int(max_fallback_cycles)
         self.progress = ProgressWatch(float(progress_timeout), self.lifecycle.tolerance)
         self._fallback_streak = 0
-        self._starved: tuple[Any, int, int] | None = None  # injected solver failure
+        self._starved: int | None = None   # injected solver failure: the cycle it ends
         self.axes = tuple(driver.axes) if driver.axes else tuple(cfg.axes)
         self.plane_axes = tuple(cfg.plane)
         self._scale = np.array([cfg.axes[a].units_per_count for a in self.plane_axes])
@@ -603,16 +605,7 @@ class ControlLoop:
         if self.log_failure is not None and self.log_failure():
             if self.reopen_log is None or not self.reopen_log():
                 raise RuntimeError(f"log_failed: {self.log_failure()}")
-        reset = getattr(self.driver, "reset", None)   # SafeDriver: clears the latched fault
-        if reset is not None:
-            reading = reset()
-        else:
-            try:
-                self.driver.close()
-            except Exception:
-                pass
-            self.driver.open()
-            reading = self.driver.read()
+        reading = self.driver.reset()
         self._last_read_t = None
         self._take_reading(reading)
         bad = self._check_reading()
@@ -677,10 +670,10 @@ class ControlLoop:
         if fault == "solver":
             v = self._starve_solver(int(params.get("cycles", 10)))
         else:
-            inject = getattr(self.driver, "inject", None)
-            if inject is None:
+            try:
+                self.driver.inject(fault, axis=axis, **params)
+            except Unsupported:
                 return Verdict(False, "this driver has no fault injection", "unsupported")
-            inject(fault, axis=axis, **params)
             v = Verdict(True, f"injected {fault}")
         if v.accepted and self.log is not None:
             self.log("/log", {"event": "inject", "fault": fault, "axis": axis,
@@ -690,28 +683,25 @@ class ControlLoop:
     def _starve_solver(self, cycles: int) -> Verdict:
         """Fault injection: the real QP solver gets one iteration a solve for ``cycles``
         cycles, so it fails (not converged) and the controller takes its fallback."""
-        settings = getattr(getattr(getattr(self.controller, "mpc", None), "solver", None),
-                           "settings", None)
-        if settings is None or not hasattr(settings, "max_iter"):
-            return Verdict(False, "this controller's solver cannot be starved", "unsupported")
         if not 1 <= cycles <= 100_000:
             return Verdict(False, "cycles must be 1 .. 100000", "invalid_request")
-        saved = self._starved[1] if self._starved is not None else settings.max_iter
-        settings.max_iter = 1
-        self._starved = (settings, saved, self.cycle + cycles)
+        try:
+            self.controller.limit_solver(1)
+        except Unsupported:
+            return Verdict(False, "this controller's solver cannot be starved", "unsupported")
+        self._starved = self.cycle + cycles
         return Verdict(True, f"injected solver failure for {cycles} cycles")
 
     def _feed_solver(self) -> None:
-        settings, saved, until = self._starved
-        if self.cycle >= until:
-            settings.max_iter = saved
+        if self.cycle >= self._starved:
+            self.controller.limit_solver(None)
             self._starved = None
 
     def _req_clear_faults(self, t: float) -> Verdict:
-        clear = getattr(self.driver, "clear_faults", None)
-        if clear is None:
+        try:
+            self.driver.clear_faults()
+        except Unsupported:
             return Verdict(False, "this driver has no fault injection", "unsupported")
-        clear()
         return Verdict(True, "injected faults cleared (a latched fault still needs reset)")
 
     def _req_snapshot(self, t: float) -> dict:

@@ -46,6 +46,7 @@ from shovel.config.errors import (
     NotOpen,
     ProtocolError,
     StaleReading,
+    Unsupported,
 )
 
 if TYPE_CHECKING:
@@ -70,10 +71,24 @@ class Health:
 
 
 class Driver(ABC):
-    """The interface the daemon and the controller code against."""
+    """The interface the daemon and the controller code against.
+
+    Every back end has ``open``, ``read``, ``write``, ``stop``, ``close`` and ``health``.
+    The optional capabilities have a default here, so callers use them without probing:
+
+    * :meth:`reset` — clear a latched fault; by default a fresh ``open`` and ``read``.
+    * a stepped clock — :attr:`stepped` is True when time passes only in :meth:`advance`
+      (a simulation); by default False, and :meth:`advance` raises :class:`Unsupported`.
+    * fault injection — :attr:`injectable` names the faults :meth:`inject` can cause;
+      by default none, and :meth:`inject` / :meth:`clear_faults` raise
+      :class:`Unsupported` (:meth:`injected` lists nothing).
+    """
 
     #: the axes this driver reads and writes, in order
     axes: tuple[str, ...] = ()
+
+    #: the faults :meth:`inject` can cause (empty: this back end has no fault injection)
+    injectable: tuple[str, ...] = ()
 
     @abstractmethod
     def open(self) -> None: ...
@@ -82,7 +97,9 @@ class Driver(ABC):
     def read(self) -> Reading: ...
 
     @abstractmethod
-    def write(self, commands: Mapping[str, float]) -> None: ...
+    def write(self, commands: Mapping[str, float]) -> dict[str, float]:
+        """Apply ``commands`` (axis → u in [-1, 1]; missing axes get 0); return the commands
+        actually applied, one per axis (after clamping and the soft end-stops)."""
 
     @abstractmethod
     def stop(self) -> None:
@@ -97,6 +114,42 @@ class Driver(ABC):
     def min_step(self) -> float:
         """The shortest loop step (s) this back end sustains for its axes (0: no limit)."""
         return 0.0
+
+    def reset(self) -> Reading:
+        """Clear a latched fault and return a fresh reading.
+
+        Default: close (best effort), open again and read; a fault that persists raises.
+        """
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - the link may be what failed; open decides
+            pass
+        self.open()
+        return self.read()
+
+    # -- optional: a stepped clock (simulation) ---------------------------------------
+    @property
+    def stepped(self) -> bool:
+        """True if time passes only in :meth:`advance` (a simulated clock)."""
+        return False
+
+    def advance(self, dt: float) -> None:
+        """Stepped clock: let ``dt`` seconds of simulated time pass with the held input."""
+        raise Unsupported(f"{type(self).__name__}: no stepped clock (it runs on the wall "
+                          f"clock)")
+
+    # -- optional: fault injection (simulators, tests) --------------------------------
+    def inject(self, fault: str, axis: str | None = None, **params: Any) -> None:
+        """Make the (simulated) rig misbehave with ``fault``, one of :attr:`injectable`."""
+        raise Unsupported(f"{type(self).__name__}: this driver has no fault injection")
+
+    def clear_faults(self) -> None:
+        """Undo every injected fault (a latched fault still needs :meth:`reset`)."""
+        raise Unsupported(f"{type(self).__name__}: this driver has no fault injection")
+
+    def injected(self) -> list[str]:
+        """The injected faults in force (none without fault injection)."""
+        return []
 
     def __enter__(self) -> Driver:
         self.open()

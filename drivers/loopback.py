@@ -25,7 +25,8 @@ FAULTS = ("stale", "disconnect", "jump", "stuck")
 
 
 class LoopbackDriver(SafeDriver):
-    """The simulated rig behind the driver interface.
+    """The simulated rig behind the driver interface (every optional capability of
+    :class:`~shovel.drivers.base.Driver`: a stepped clock, fault injection).
 
     Parameters
     ----------
@@ -47,6 +48,8 @@ class LoopbackDriver(SafeDriver):
     **safety
         Settings of the shared safety layer (:class:`~shovel.drivers.base.SafetyConfig`).
     """
+
+    injectable = FAULTS
 
     def __init__(self, cfg: RigConfig, clock: str = "wall", seed: int = 0,
                  noise_counts: float = 0.0, models: Mapping[str, AxisModel] | None = None,
@@ -96,6 +99,11 @@ class LoopbackDriver(SafeDriver):
         # a lost link leaves the amplifiers unpowered (their watchdog), as on the rig
         return {a: 0.0 for a in self.axes} if self._disconnected else self._u
 
+    @property
+    def stepped(self) -> bool:
+        """True with ``clock="stepped"``: the plant moves only in :meth:`advance`."""
+        return self.clock == "stepped"
+
     def advance(self, dt: float) -> None:
         """Stepped clock: move the simulation on by ``dt`` with the held input."""
         if self.clock != "stepped":
@@ -103,6 +111,7 @@ class LoopbackDriver(SafeDriver):
         self.plant.step(self._plant_input(), dt)
 
     def min_step(self) -> float:
+        """The plant's internal integration step."""
         return self.plant.internal_dt
 
     # -- back end ---------------------------------------------------------------------
@@ -183,6 +192,8 @@ class LoopbackDriver(SafeDriver):
         self.plant.stuck.clear()
 
     def injected(self) -> list[str]:
+        """The injected faults in force: ``stale``, ``disconnect``, ``jump:AXIS``,
+        ``stuck:AXIS``."""
         out = (["stale"] if self._stale is not None else []) \
             + (["disconnect"] if self._disconnected else [])
         out += [f"jump:{a}" for a in self._offsets] + [f"stuck:{a}" for a in self.plant.stuck]

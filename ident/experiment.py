@@ -662,7 +662,7 @@ def run_experiment(driver: Driver, cfg: RigConfig, axis: str, settings: IdentSet
         raise IdentRefused(f"unknown axis {axis!r} (axes: {', '.join(cfg.axes)})")
     if axis not in driver.axes:
         raise IdentRefused(f"the driver has no axis {axis!r} (has {', '.join(driver.axes)})")
-    min_step = float(getattr(driver, "min_step", lambda: 0.0)())
+    min_step = float(driver.min_step())
     try:
         first = driver.read()
     except DriverFault as e:
@@ -681,7 +681,7 @@ def run_plan(driver: Driver, plan: ExperimentPlan,
     dt = 1.0 / plan.rate
     ctrl = PIDController(s.gains_for(axis), dt)
     others = {a: 0.0 for a in driver.axes if a != axis}
-    stepped = getattr(driver, "clock", None) == "stepped" and hasattr(driver, "advance")
+    stepped = driver.stepped
     t_arr, u_arr, y_arr = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
     lo, hi = plan.guard
     every = max(1, n // 200)
@@ -708,7 +708,7 @@ def run_plan(driver: Driver, plan: ExperimentPlan,
             uc = ctrl.step(plan.r[k] - y) + plan.w[k]
             uk = min(1.0, max(-1.0, uc))
             applied = driver.write({axis: uk, **others})
-            u_arr[k] = applied[axis] if isinstance(applied, Mapping) else uk
+            u_arr[k] = applied[axis]
             if stepped:
                 driver.advance(dt)
             else:

@@ -20,7 +20,7 @@ from shovel.drivers.rt100_serial import RT100SerialDriver
 
 class LoopbackHarness:
     kind = "loopback"
-    supports = {"stale", "disconnect", "jump", "stuck"}
+    supports = set(LoopbackDriver.injectable)
 
     def __init__(self, cfg):
         self.cfg = cfg

@@ -16,9 +16,10 @@ from shovel.config.errors import (
     LinkLost,
     NotOpen,
     StaleReading,
+    Unsupported,
 )
 from shovel.config.rig import load_config
-from shovel.drivers.base import Reading
+from shovel.drivers.base import Driver, Health, Reading
 
 STEP = 0.03
 
@@ -189,3 +190,61 @@ def test_context_manager_stops_and_closes(rig):
         run(rig, drv, {"z": -0.5}, 0.1)
     assert not drv.is_open and all(v == 0.0 for v in drv.outputs.values())
     assert rig.actuator("z") == 0.0
+
+
+def test_optional_capabilities_are_on_the_interface(rig):
+    """Reset, a stepped clock and fault injection: present, or a typed refusal."""
+    drv = rig.make()
+    drv.open()
+    assert drv.injected() == []
+    assert drv.stepped is (rig.kind == "loopback")     # the harness steps the loopback
+    if drv.injectable:
+        assert set(drv.injectable) == rig.supports
+        drv.inject("stuck", axis="z")
+        assert drv.injected() == ["stuck:z"]
+        drv.clear_faults()
+        assert drv.injected() == []
+    else:
+        with pytest.raises(Unsupported):
+            drv.inject("disconnect")
+        with pytest.raises(Unsupported):
+            drv.clear_faults()
+    if not drv.stepped:
+        with pytest.raises(Unsupported):
+            drv.advance(0.01)
+    assert set(drv.reset().counts) == set(drv.axes)
+
+
+def test_default_reset_reopens_and_reads():
+    """A back end without a reset of its own: close (even if that fails), open, read."""
+
+    class Minimal(Driver):
+        axes = ("z",)
+
+        def __init__(self):
+            self.calls = []
+
+        def open(self):
+            self.calls.append("open")
+
+        def read(self):
+            self.calls.append("read")
+            return Reading(0.0, {"z": 0})
+
+        def write(self, commands):
+            return {"z": 0.0}
+
+        def stop(self):
+            self.calls.append("stop")
+
+        def close(self):
+            self.calls.append("close")
+            raise OSError("the link is gone")
+
+        def health(self):
+            return Health()
+
+    d = Minimal()
+    assert d.reset().counts == {"z": 0}
+    assert d.calls == ["close", "open", "read"]
+    assert not d.stepped and d.injectable == () and d.min_step() == 0.0

@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from shovel.config.errors import Unsupported
 from shovel.config.rig import load_config
 from shovel.daemon.lifecycle import Lifecycle, Mode
 from shovel.daemon.loop import ControlLoop, Scheduler
@@ -41,6 +42,9 @@ class PointController:
 
     def set_plan(self, plan):
         self.target = np.asarray(plan.waypoints[-1], dtype=float)
+
+    def limit_solver(self, max_iter):
+        raise Unsupported("PointController has no solver")
 
     def step(self, counts, dt):
         if len(self.dts) in self.slow_cycles:

@@ -177,6 +177,21 @@ def test_solver_failure_brakes_never_raises(cfg, models):
     assert ctl.step(_counts(ctl, ctl.position())).status == "solved"
 
 
+def test_limit_solver_starves_then_restores_the_configured_budget(cfg, models):
+    """The daemon's solver fault injection: a cap of one iteration, then the configured."""
+    ctl = _controller(cfg, models)
+    ctl.reset(_counts(ctl, [0.0, -50.0]))
+    ctl.set_route([[0.0, -50.0], [5.0, -40.0]])
+    assert ctl.step(_counts(ctl, ctl.position())).status == "solved"
+    configured = ctl.mpc.solver.settings.max_iter
+    ctl.limit_solver(1)
+    assert ctl.mpc.solver.settings.max_iter == 1
+    assert ctl.step(_counts(ctl, ctl.position())).fallback
+    ctl.limit_solver(None)
+    assert ctl.mpc.solver.settings.max_iter == configured == ctl.mpc.settings.max_iter
+    assert ctl.step(_counts(ctl, ctl.position())).status == "solved"
+
+
 def test_options_validated(cfg, models):
     with pytest.raises(InvalidConfig, match="control_horizon"):
         _controller(cfg, models, horizon=3, control_horizon=4)

@@ -178,7 +178,7 @@ def _measure(cfg, args, settings):
     driver = make_driver(cfg, kind, **options)
     show = args.progress or sys.stderr.isatty()
     sines = None
-    wall = getattr(driver, "clock", "wall") != "stepped"
+    wall = not driver.stepped
     if wall:
         _realtime(cfg)
     driver.open()

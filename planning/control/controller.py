@@ -323,6 +323,13 @@ class PlaneController:
         if self.hold_point is None and self._initialized:
             self.hold_point = self.position()
 
+    def limit_solver(self, max_iter: int | None) -> None:
+        """Fault injection: cap the QP solver at ``max_iter`` iterations a solve (1: every
+        solve fails, not converged, and :meth:`step` takes its fallback); ``None``: the
+        configured ``max_iter`` again. A solver rebuilt for a new field starts uncapped."""
+        st = self.mpc.solver.settings
+        st.max_iter = self.mpc.settings.max_iter if max_iter is None else int(max_iter)
+
     # -- the step ------------------------------------------------------------------------
     def _fine_block(self, a: str) -> tuple[np.ndarray, float]:
         """``([[A, B], [0, 1]], h)``: axis ``a``'s ZOH block at a fine step ``h`` (1/300 of
