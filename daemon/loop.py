@@ -1,18 +1,20 @@
 """The fixed-rate control loop: read → estimate → reference → solve → write → publish → log.
 
 The loop thread wakes on absolute deadlines ``origin + k·step`` (never "now + step", which
-drifts by every cycle's lateness) and in each cycle
+drifts by every cycle's lateness) and each cycle (:meth:`ControlLoop.run_cycle`) runs
+its phases in order, one method each:
 
-1. reads the encoders (``driver.read``),
-2. takes the requests other threads have posted (commands, an accepted plan, a new field),
-3. steps the controller with the counts and the *true* elapsed time since the last
+1. read the encoders (``driver.read``),
+2. serve the requests other threads have posted (commands, an accepted plan, a new field;
+   the handlers are in :mod:`shovel.daemon.requests`),
+3. update: step the controller with the counts and the *true* elapsed time since the last
    reading (estimate, reference, solve: the controller times those phases itself),
-4. writes the input (or zeros when the lifecycle says so),
-5. publishes the state (a non-blocking put) and hands the cycle's records to the logger
-   (a non-blocking queue put),
-6. pings the systemd watchdog while healthy.
+4. write the input (or zeros when the lifecycle says so),
+5. publish the state (a non-blocking put),
+6. log: hand the cycle's records to the logger (a non-blocking queue put),
 
-Each phase is timed into the state (``timing``) and the ``/timing`` log topic.
+then pings the systemd watchdog while healthy. Each phase is timed into the state
+(``timing``) and the ``/timing`` log topic.
 
 Overrun policy — *run late at once, stay on the grid, skip what is lost*
     When a cycle ends after the next deadline, the next cycle starts at once (late) and
@@ -40,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from shovel.config.errors import Unsupported
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode, Verdict
+from shovel.daemon.requests import serve_requests
 
 
 @dataclass
@@ -139,6 +141,30 @@ class LoopRequest:
     def answer(self, result: Any) -> None:
         self.result = result
         self.done.set()
+
+
+@dataclass
+class Cycle:
+    """What one cycle has found and decided, handed from phase to phase."""
+
+    woke: float                              # the cycle's time (its wake-up)
+    dt: float                                # seconds since the last reading
+    inputs: dict[str, float]                 # the commands (zeros unless the controller ran)
+    timing: dict[str, float] = field(default_factory=dict)   # ms per phase
+    fault: tuple[str, str] | None = None     # (kind, message) the read found
+    step: Any = None                         # the controller's ControlStep, if it ran
+    written: bool = False                    # the driver took this cycle's write
+    state: dict = field(default_factory=dict)
+    payload: bytes = b""                     # the state, encoded
+    t_ns: int = 0                            # log time of the cycle's records
+
+
+def _update_times(step: Any, update_ms: float) -> dict[str, float]:
+    """The update phase's time split into the controller's own estimate and solve times
+    and the rest (the reference and the loop's bookkeeping)."""
+    est = float(getattr(step, "estimate_ms", 0.0) or 0.0) if step else 0.0
+    sol = float(getattr(step, "solve_ms", 0.0) or 0.0) if step else 0.0
+    return {"estimate": est, "reference": max(0.0, update_ms - est - sol), "solve": sol}
 
 
 def _encode(obj: Any) -> bytes:
@@ -330,128 +356,150 @@ class ControlLoop:
             self.running = False
 
     def run_cycle(self, woke: float, lateness: float) -> None:
-        """One cycle (public so tests can drive it on a stepped clock)."""
+        """One cycle (public so tests can drive it on a stepped clock): read, serve
+        requests, update, write, publish, log, each timed into ``timing`` (ms)."""
         c0 = self.clock()
-        lc = self.lifecycle
-        timing: dict[str, float] = {}
-        step = None
-        written = False
-        inputs = self._zero
-        fault: tuple[str, str] | None = None
-        dt = self.step
-
-        # 1. read (no I/O at all while in fault: the link may be gone)
-        if lc.mode is not Mode.FAULT:
-            try:
-                reading = self.driver.read()
-            except Exception as e:  # DriverFault, or any failure of the link
-                fault = (getattr(e, "code", type(e).__name__), str(e))
-            else:
-                dt = self._take_reading(reading)
-                fault = self._check_reading()
-            if fault is None and self.log_failure is not None:
-                why = self.log_failure()
-                if why:
-                    fault = ("log_failed", why)
+        cy = Cycle(woke, self.step, self._zero)
+        self._read(cy)
         t1 = self.clock()
-        timing["read"] = _ms(t1 - c0)
-
-        # 2. requests from the other threads
-        self._serve_requests(woke)
-        if fault is not None:
-            self._fault(woke, *fault)
+        cy.timing["read"] = _ms(t1 - c0)
+        self._serve_requests(cy)
         t2 = self.clock()
-        timing["requests"] = _ms(t2 - t1)
-
-        # 3. estimate, reference, solve
-        if self._starved is not None:
-            self._feed_solver()
-        action = lc.action
-        if action is not Action.ZERO:
-            try:
-                step = self.controller.step(dict(self.counts), dt)
-                inputs = {a: float(step.inputs.get(a, 0.0)) for a in self.axes}
-                if not all(math.isfinite(u) for u in inputs.values()):
-                    raise FloatingPointError(f"non-finite input {inputs}")
-                self.plane = np.asarray(step.plane, dtype=float)
-                self._last_step = step
-            except Exception as e:
-                inputs = self._zero
-                step = None
-                self._fault(woke, "controller_error", f"{type(e).__name__}: {e}")
-            else:
-                self._fallback_streak = self._fallback_streak + 1 \
-                    if getattr(step, "fallback", False) else 0
-                if self._fallback_streak > self.max_fallback_cycles:
-                    inputs = self._zero
-                    self._fault(woke, "solver_failed",
-                                f"no solution for {self._fallback_streak} cycles in a row "
-                                f"({getattr(step, 'detail', '') or 'fallback'})")
-                    self._fallback_streak = 0
+        cy.timing["requests"] = _ms(t2 - t1)
+        self._update(cy)
         t3 = self.clock()
-        control_ms = _ms(t3 - t2)
-        est = float(getattr(step, "estimate_ms", 0.0) or 0.0) if step else 0.0
-        sol = float(getattr(step, "solve_ms", 0.0) or 0.0) if step else 0.0
-        timing["estimate"] = est
-        timing["reference"] = max(0.0, control_ms - est - sol)
-        timing["solve"] = sol
+        cy.timing.update(_update_times(cy.step, _ms(t3 - t2)))
+        self._write(cy)
+        t4 = self.clock()
+        cy.timing["write"] = _ms(t4 - t3)
+        self._track_goal(cy)          # timed with the publish, as it always was
+        self._publish(cy, lateness)
+        t5 = self.clock()
+        cy.timing["publish"] = _ms(t5 - t4)
+        self._log_cycle(cy)
+        t6 = self.clock()
+        cy.timing["log"] = _ms(t6 - t5)
+        self._log_timing(cy, lateness, t6 - c0)
+        self._notify(t6)
+        self.cycle += 1
 
-        # 4. write
+    # -- the phases of a cycle ---------------------------------------------------------
+    def _read(self, cy: Cycle) -> None:
+        """Read the encoders (no I/O at all in fault: the link may be gone). A failed
+        read, a reading outside the travel, an unhealthy driver or a log not being
+        written is the cycle's fault (entered after the requests)."""
+        if self.lifecycle.mode is Mode.FAULT:
+            return
+        try:
+            reading = self.driver.read()
+        except Exception as e:  # DriverFault, or any failure of the link
+            cy.fault = (getattr(e, "code", type(e).__name__), str(e))
+        else:
+            cy.dt = self._take_reading(reading)
+            cy.fault = self._check_reading()
+        if cy.fault is None and self.log_failure is not None:
+            why = self.log_failure()
+            if why:
+                cy.fault = ("log_failed", why)
+
+    def _serve_requests(self, cy: Cycle) -> None:
+        """Serve the requests other threads posted (:mod:`shovel.daemon.requests`), then
+        enter the fault the read found, if any."""
+        serve_requests(self, cy.woke)
+        if cy.fault is not None:
+            self._fault(cy.woke, *cy.fault)
+
+    def _update(self, cy: Cycle) -> None:
+        """Step the controller (estimate, reference, solve) with the counts and the true
+        ``dt``, unless the lifecycle zeroes the outputs. A controller error, a non-finite
+        input or more than ``max_fallback_cycles`` on the fallback is a fault."""
+        if self._starved is not None and self.cycle >= self._starved:
+            self.controller.limit_solver(None)      # the injected solver failure is over
+            self._starved = None
+        if self.lifecycle.action is Action.ZERO:
+            return
+        try:
+            step = self.controller.step(dict(self.counts), cy.dt)
+            inputs = {a: float(step.inputs.get(a, 0.0)) for a in self.axes}
+            if not all(math.isfinite(u) for u in inputs.values()):
+                raise FloatingPointError(f"non-finite input {inputs}")
+            self.plane = np.asarray(step.plane, dtype=float)
+            self._last_step = step
+        except Exception as e:
+            self._fault(cy.woke, "controller_error", f"{type(e).__name__}: {e}")
+            return
+        cy.step, cy.inputs = step, inputs
+        self._fallback_streak = self._fallback_streak + 1 \
+            if getattr(step, "fallback", False) else 0
+        if self._fallback_streak > self.max_fallback_cycles:
+            cy.inputs = self._zero
+            self._fault(cy.woke, "solver_failed",
+                        f"no solution for {self._fallback_streak} cycles in a row "
+                        f"({getattr(step, 'detail', '') or 'fallback'})")
+            self._fallback_streak = 0
+
+    def _write(self, cy: Cycle) -> None:
+        """Write the inputs, or zeros while the lifecycle says so (nothing at all in
+        fault); a failed write is a fault."""
+        lc = self.lifecycle
         if lc.mode is not Mode.FAULT:
             try:
-                self.driver.write(inputs if lc.outputs_enabled else self._zero)
-                written = True
+                self.driver.write(cy.inputs if lc.outputs_enabled else self._zero)
+                cy.written = True
             except Exception as e:
-                inputs = self._zero
-                self._fault(woke, getattr(e, "code", type(e).__name__), str(e))
+                cy.inputs = self._zero
+                self._fault(cy.woke, getattr(e, "code", type(e).__name__), str(e))
         if not lc.outputs_enabled:
-            inputs = self._zero
-        t4 = self.clock()
-        timing["write"] = _ms(t4 - t3)
+            cy.inputs = self._zero
 
-        # lifecycle progress (arrival) on the controller's distance to the route's end
+    def _track_goal(self, cy: Cycle) -> None:
+        """The lifecycle's progress (arrival) on the controller's distance to the route's
+        end; a move that stops getting closer (:class:`ProgressWatch`) is a fault."""
+        step, lc = cy.step, self.lifecycle
         if step is not None and lc.mode in (Mode.MOVING, Mode.ARRIVED):
-            tr = lc.progress(woke, float(step.arrived_distance))
+            tr = lc.progress(cy.woke, float(step.arrived_distance))
             if tr is not None:
                 self._on_transition(tr)
         if step is not None and lc.mode is Mode.MOVING:
-            why = self.progress.check(woke, self.plane, int(getattr(step, "leg", 0)))
+            why = self.progress.check(cy.woke, self.plane, int(getattr(step, "leg", 0)))
             if why is not None:
-                inputs = self._zero
-                self._fault(woke, "no_progress", why)
+                cy.inputs = self._zero
+                self._fault(cy.woke, "no_progress", why)
 
-        # 5. publish
-        state = self._state(woke, inputs, step, timing, lateness)
-        payload = _encode(state)
+    def _publish(self, cy: Cycle, lateness: float) -> None:
+        """Publish the state (a non-blocking put on the bus)."""
+        cy.state = self._state(cy.woke, cy.inputs, cy.step, cy.timing, lateness)
+        cy.payload = _encode(cy.state)
         if self.publish_state is not None:
-            self.publish_state(payload)
-        t5 = self.clock()
-        timing["publish"] = _ms(t5 - t4)
+            self.publish_state(cy.payload)
 
-        # 6. hand the records to the logger
-        if self.log is not None:
-            t_ns = time.time_ns()
-            self.log("/state", payload, t_ns)
-            self.log("/command", {"t": state["t"], "cycle": self.cycle, "inputs": inputs,
-                                  "status": getattr(step, "status", lc.action.value),
-                                  "fallback": bool(getattr(step, "fallback", False)),
-                                  "slack_active": bool(getattr(step, "slack_active", False)),
-                                  "written": written}, t_ns)
-        t6 = self.clock()
-        timing["log"] = _ms(t6 - t5)
-        compute = t6 - c0
+    def _log_cycle(self, cy: Cycle) -> None:
+        """Hand the state and the command to the logger (non-blocking queue puts)."""
+        if self.log is None:
+            return
+        step = cy.step
+        cy.t_ns = time.time_ns()
+        self.log("/state", cy.payload, cy.t_ns)
+        self.log("/command", {"t": cy.state["t"], "cycle": self.cycle, "inputs": cy.inputs,
+                              "status": getattr(step, "status", self.lifecycle.action.value),
+                              "fallback": bool(getattr(step, "fallback", False)),
+                              "slack_active": bool(getattr(step, "slack_active", False)),
+                              "written": cy.written}, cy.t_ns)
+
+    def _log_timing(self, cy: Cycle, lateness: float, compute: float) -> None:
+        """After the cycle: its lateness and compute time into the percentiles, its
+        publish/log/compute times for the next state, and the ``/timing`` record."""
+        timing = cy.timing
         self._prev_tail = {"publish": timing["publish"], "log": timing["log"],
                            "compute": _ms(compute)}
         self.lateness.add(_ms(lateness))
         self.compute.add(_ms(compute))
         if self.log is not None:
             sch = self.scheduler
-            self.log("/timing", {"t": state["t"], "cycle": self.cycle, "dt": dt,
+            self.log("/timing", {"t": cy.state["t"], "cycle": self.cycle, "dt": cy.dt,
                                  "lateness_ms": _ms(lateness), "compute_ms": _ms(compute),
                                  "phases": timing, "overruns": sch.overruns if sch else 0,
-                                 "missed": sch.missed if sch else 0}, t_ns)
-        self._notify(t6)
-        self.cycle += 1
+                                 "missed": sch.missed if sch else 0}, cy.t_ns)
 
     # -- pieces of a cycle -------------------------------------------------------------
     def _take_reading(self, reading) -> float:
@@ -556,154 +604,3 @@ class ControlLoop:
         if now - self._last_status >= self.status_interval:
             self._last_status = now
             n.status(self.status_line())
-
-    # -- requests (answered on the loop thread) ----------------------------------------
-    def _serve_requests(self, t: float, limit: int = 8) -> None:
-        for _ in range(limit):
-            try:
-                req = self.inbox.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                req.answer(getattr(self, f"_req_{req.kind}")(t, **req.args))
-            except Exception as e:  # never let a request break the loop
-                req.answer(Verdict(False, f"internal error: {type(e).__name__}: {e}",
-                                   "internal"))
-
-    def _resume(self) -> None:
-        """Before driving again from a zero-output mode: estimator at the reading, hold."""
-        self.controller.reset(dict(self.counts))
-        self._hold_at(self._measured_plane())
-
-    def _req_cmd(self, t: float, cmd: str) -> Verdict:
-        lc = self.lifecycle
-        before = lc.mode
-        if cmd == "reset" and before is Mode.FAULT:
-            lc.command(t, cmd)
-            try:
-                self._recover()
-            except Exception as e:
-                return Verdict(False, f"reset failed, still in fault: {type(e).__name__}: {e}",
-                               "reset_failed")
-            lc.recovered(t)
-            self._abandon_goal("reset")
-            return Verdict(True, "reset: driver re-opened, holding position")
-        v = lc.command(t, cmd)
-        if v.accepted and lc.mode is Mode.IDLE and before is not Mode.IDLE:
-            if before in (Mode.STOPPED, Mode.STARTING):
-                self._resume()
-            else:
-                self._hold_at(self.plane)
-            self._abandon_goal(cmd)
-        elif v.accepted and lc.mode is Mode.IDLE and cmd == "hold":
-            self._hold_at(self.plane)
-        elif v.accepted and lc.mode is Mode.STOPPED:
-            self._abandon_goal(cmd)
-        return v
-
-    def _recover(self) -> None:
-        if self.log_failure is not None and self.log_failure():
-            if self.reopen_log is None or not self.reopen_log():
-                raise RuntimeError(f"log_failed: {self.log_failure()}")
-        reading = self.driver.reset()
-        self._last_read_t = None
-        self._take_reading(reading)
-        bad = self._check_reading()
-        if bad is not None:
-            self.driver.stop()
-            raise RuntimeError(f"{bad[0]}: {bad[1]}")
-        self._resume()
-
-    def _abandon_goal(self, why: str) -> None:
-        if self.goal is not None and self.goal.get("status") in ("moving", "planning"):
-            self.goal["status"] = "abandoned"
-            if self.log is not None:
-                self.log("/goal", {"id": self.goal["id"], "event": "abandoned", "reason": why},
-                         time.time_ns())
-
-    def _req_prepare_goal(self, t: float) -> dict:
-        """Hold still for the planner; return where the plan must start."""
-        lc = self.lifecycle
-        v = lc.goal_verdict()
-        if not v.accepted:
-            return {"verdict": v}
-        if lc.mode is Mode.MOVING:
-            lc.command(t, "hold")
-            self._abandon_goal("new goal")
-            self._hold_at(self.plane)
-        elif lc.mode is Mode.STOPPED:
-            self.hold_point = self._measured_plane()
-        return {"verdict": v, "start": self.hold_point.copy()}
-
-    def _req_start_goal(self, t: float, goal_id: int, plan, target, field=None,
-                        start=None) -> Verdict:
-        lc = self.lifecycle
-        if start is not None and self.hold_point is not None and \
-                not np.allclose(self.hold_point, start):
-            return Verdict(False, "the rig moved while the goal was planned (another goal or "
-                           "command came in between); send the goal again", "superseded")
-        before = lc.mode
-        v = lc.start_goal(t, goal_id)
-        if not v.accepted:
-            return v
-        if before is Mode.STOPPED:
-            self.controller.reset(dict(self.counts))
-        if field is not None:
-            self.field = field
-        self.controller.set_plan(plan)
-        self.progress.start(plan.waypoints, t)
-        self.goal = {"id": goal_id, "target": [float(x) for x in target], "status": "moving",
-                     "length": float(plan.length)}
-        return v
-
-    def _req_set_field(self, t: float, field) -> Verdict:
-        self.field = field
-        if self.lifecycle.mode is Mode.MOVING:
-            self.lifecycle.command(t, "hold")
-            self._abandon_goal("field replaced")
-            self._hold_at(self.plane)
-            return Verdict(True, "field replaced; the route planned on the old field was "
-                           "abandoned, holding position")
-        return Verdict(True, "field replaced")
-
-    def _req_inject(self, t: float, fault: str, axis: str | None = None, **params) -> Verdict:
-        if fault == "solver":
-            v = self._starve_solver(int(params.get("cycles", 10)))
-        else:
-            try:
-                self.driver.inject(fault, axis=axis, **params)
-            except Unsupported:
-                return Verdict(False, "this driver has no fault injection", "unsupported")
-            v = Verdict(True, f"injected {fault}")
-        if v.accepted and self.log is not None:
-            self.log("/log", {"event": "inject", "fault": fault, "axis": axis,
-                              "cycle": self.cycle, **params}, time.time_ns())
-        return v
-
-    def _starve_solver(self, cycles: int) -> Verdict:
-        """Fault injection: the real QP solver gets one iteration a solve for ``cycles``
-        cycles, so it fails (not converged) and the controller takes its fallback."""
-        if not 1 <= cycles <= 100_000:
-            return Verdict(False, "cycles must be 1 .. 100000", "invalid_request")
-        try:
-            self.controller.limit_solver(1)
-        except Unsupported:
-            return Verdict(False, "this controller's solver cannot be starved", "unsupported")
-        self._starved = self.cycle + cycles
-        return Verdict(True, f"injected solver failure for {cycles} cycles")
-
-    def _feed_solver(self) -> None:
-        if self.cycle >= self._starved:
-            self.controller.limit_solver(None)
-            self._starved = None
-
-    def _req_clear_faults(self, t: float) -> Verdict:
-        try:
-            self.driver.clear_faults()
-        except Unsupported:
-            return Verdict(False, "this driver has no fault injection", "unsupported")
-        return Verdict(True, "injected faults cleared (a latched fault still needs reset)")
-
-    def _req_snapshot(self, t: float) -> dict:
-        return {"mode": self.lifecycle.mode, "hold": None if self.hold_point is None
-                else self.hold_point.copy(), "plane": self.plane.copy(), "field": self.field}
