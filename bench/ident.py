@@ -39,14 +39,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from shovel.config.errors import IdentAborted  # noqa: E402
 from shovel.config.rig import load_config  # noqa: E402
 from shovel.drivers.registry import make_driver  # noqa: E402
-from shovel.ident.experiment import (  # noqa: E402
-    PIDController,
-    ident_settings,
-    plan_experiment,
-    run_plan,
-    with_overrides,
-)
+from shovel.ident.experiment import run_plan  # noqa: E402
+from shovel.ident.pid import PIDController  # noqa: E402
 from shovel.ident.pipeline import identify  # noqa: E402
+from shovel.ident.plan import plan_experiment  # noqa: E402
+from shovel.ident.settings import ident_settings, with_overrides  # noqa: E402
 from shovel.planning.control.models import load_models  # noqa: E402
 from shovel.planning.control.plant import LoopbackPlant
 

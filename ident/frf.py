@@ -26,7 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from shovel.config.errors import InvalidRecord
-from shovel.ident.experiment import Record, snap_to_grid
+from shovel.ident.excitation import snap_to_grid
+from shovel.ident.record import Record
 
 
 @dataclass

@@ -12,9 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from shovel.ident.experiment import IdentSettings, Record
 from shovel.ident.fit import FittedModel, fit_frf
 from shovel.ident.frf import FrequencyResponse, SineCheck, record_frf
+from shovel.ident.record import Record
+from shovel.ident.settings import IdentSettings
 from shovel.planning.control.models import AxisModel, load_models, write_models
 
 if TYPE_CHECKING:

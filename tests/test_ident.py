@@ -15,21 +15,15 @@ from shovel.config.errors import IdentAborted, IdentRefused, InvalidConfig, Inva
 from shovel.config.rig import load_config
 from shovel.daemon import cli
 from shovel.drivers.registry import make_driver
-from shovel.ident.experiment import (
-    MEASURE,
-    PIDController,
-    Record,
-    band_limited_noise,
-    closed_loop_responses,
-    ident_settings,
-    plan_experiment,
-    run_experiment,
-    run_plan,
-    with_overrides,
-)
+from shovel.ident.excitation import band_limited_noise
+from shovel.ident.experiment import run_experiment, run_plan
 from shovel.ident.fit import fit_frf, step_response
 from shovel.ident.frf import FrequencyResponse, record_frf
+from shovel.ident.pid import PIDController
 from shovel.ident.pipeline import identify, write_model_file
+from shovel.ident.plan import MEASURE, closed_loop_responses, plan_experiment
+from shovel.ident.record import Record
+from shovel.ident.settings import ident_settings, with_overrides
 from shovel.planning.control.models import load_models
 
 CFG = load_config()

@@ -85,8 +85,9 @@ def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import IdentRefused
     from shovel.config.rig import load_config
     from shovel.daemon.jsonio import dumps
-    from shovel.ident.experiment import Record, ident_settings, with_overrides
     from shovel.ident.pipeline import identify, write_model_file
+    from shovel.ident.record import Record
+    from shovel.ident.settings import ident_settings, with_overrides
 
     cfg = load_config(args.config)
     analysis = {"order": args.order, "zeros": args.zeros, "resolution": args.resolution,
