@@ -40,8 +40,10 @@ from shovel.config.errors import IdentAborted  # noqa: E402
 from shovel.config.rig import load_config  # noqa: E402
 from shovel.config.settings import ident_settings, with_overrides  # noqa: E402
 from shovel.drivers.registry import make_driver  # noqa: E402
-from shovel.ident.experiment import PIDController, plan_experiment, run_plan  # noqa: E402
+from shovel.ident.experiment import run_plan  # noqa: E402
+from shovel.ident.pid import PIDController  # noqa: E402
 from shovel.ident.pipeline import identify  # noqa: E402
+from shovel.ident.plan import plan_experiment  # noqa: E402
 from shovel.planning.control.models import load_models  # noqa: E402
 from shovel.planning.control.plant import LoopbackPlant
 

@@ -86,8 +86,8 @@ def run(args: argparse.Namespace) -> int:
     from shovel.config.rig import load_config
     from shovel.config.settings import ident_settings, with_overrides
     from shovel.daemon.jsonio import dumps
-    from shovel.ident.experiment import Record
     from shovel.ident.pipeline import identify, write_model_file
+    from shovel.ident.record import Record
 
     cfg = load_config(args.config)
     analysis = {"order": args.order, "zeros": args.zeros, "resolution": args.resolution,
@@ -179,7 +179,7 @@ def _measure(cfg, args, settings):
     driver = make_driver(cfg, kind, **options)
     show = args.progress or sys.stderr.isatty()
     sines = None
-    wall = getattr(driver, "clock", "wall") != "stepped"
+    wall = not driver.stepped
     if wall:
         _realtime(cfg)
     driver.open()
