@@ -147,7 +147,7 @@ class Daemon:
             rotate_bytes=int(lg.rotate_mb * 1024 * 1024), compression=lg.compression,
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
-                      "driver": getattr(self.driver, "kind", type(self.driver).__name__)})
+                      "driver": self.driver.kind})
         kinds = ["goal", "field", "cmd"] + (["sim"] if self.driver.injectable else [])
         self.bus = DaemonBus(self.s.rig, self.handle, listen=self.s.listen,
                              connect=self.s.connect, kinds=kinds,

@@ -86,6 +86,9 @@ class Driver(ABC):
       :class:`Unsupported` (:meth:`injected` lists nothing).
     """
 
+    #: the back end's registry name (``loopback``, ``serial``, ``can``), for health and logs
+    kind: str = "driver"
+
     #: the axes this driver reads and writes, in order
     axes: tuple[str, ...] = ()
 
@@ -211,7 +214,6 @@ class SafeDriver(Driver):
         default ``[driver]``'s.
     """
 
-    kind = "driver"
 
     def __init__(self, cfg: RigConfig, axes: tuple[str, ...], kind: str,
                  safety: SafetyConfig | None = None) -> None:

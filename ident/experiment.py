@@ -172,7 +172,7 @@ def run_plan(driver: Driver, plan: ExperimentPlan,
                  meta={"settings": s.to_json(), "plan": plan.to_json(), "ended": ended,
                        "samples": done, "late": late, "worst_late_s": worst,
                        "stepped": stepped,
-                       "driver": getattr(driver, "kind", type(driver).__name__)})
+                       "driver": driver.kind})
     if error is not None:
         error.record = rec
         raise error
