@@ -214,7 +214,6 @@ class SafeDriver(Driver):
         default ``[driver]``'s.
     """
 
-
     def __init__(self, cfg: RigConfig, axes: tuple[str, ...], kind: str,
                  safety: SafetyConfig | None = None) -> None:
         self.cfg = cfg
