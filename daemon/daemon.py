@@ -30,8 +30,7 @@ from shovel.daemon.logger import McapLogger
 from shovel.daemon.loop import ControlLoop
 from shovel.daemon.realtime import apply_realtime
 from shovel.daemon.sdnotify import Notifier
-from shovel.planning.coarse.turning import plane_axis_limits
-from shovel.planning.coarse.turning3d import space_axis_limits
+from shovel.planning.coarse.space import space_of
 
 
 @dataclass
@@ -368,8 +367,8 @@ class Daemon:
                                      margin=self.s.margin,
                                      radius=self.s.radius if req.radius is None else req.radius,
                                      turn=req.turn or self.s.turn, count_unpruned=False,
-                                     axis_limits=(space_axis_limits if len(self.cfg.plane)
-                                                  == 3 else plane_axis_limits)(self.cfg))
+                                     axis_limits=space_of(len(self.cfg.plane)).axis_limits(
+                                         self.cfg))
             v = self.loop.request("start_goal", goal_id=goal_id, plan=plan,
                                   target=req.target, field=field, start=start)
             if not v.accepted:

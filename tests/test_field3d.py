@@ -10,20 +10,12 @@ import pytest
 
 from shovel.config.errors import GoalInObstacle, InvalidField, NoPath, OutOfBounds
 from shovel.daemon.cli import main
+from shovel.planning.coarse.boxes import direction_blocked, direction_code, solid_boxes
 from shovel.planning.coarse.field import load_field, parse_field, points_in_obstacles
 from shovel.planning.coarse.planner import plan, polyline_length
 from shovel.planning.coarse.search import dijkstra
-from shovel.planning.coarse.visibility import VisibilityGraph, segments_clear
-from shovel.planning.coarse.visibility3d import (
-    DEFAULT_PIECES,
-    direction_blocked_3d,
-    direction_code_3d,
-    edge_points,
-    graph_nodes_3d,
-    segments_clear_3d,
-    solid,
-    visibility_graph_3d,
-)
+from shovel.planning.coarse.visibility import VisibilityGraph, segments_clear, visibility_graph
+from shovel.planning.coarse.visibility3d import DEFAULT_PIECES, edge_points, graph_nodes_3d
 
 #: The over-the-wall case: start, goal and the exact shortest length (unfold the wall).
 WALL_LENGTH = math.sqrt((2 * math.sqrt(20) + 2) ** 2 + 8 ** 2)
@@ -44,7 +36,7 @@ _T = (np.arange(840) + 0.5) / 840
 
 
 def sampled_clear(p, q, f):
-    mins, maxs = solid(f)
+    mins, maxs = solid_boxes(f.mins, f.maxs)
     out = np.ones(len(p), dtype=bool)
     for k in range(len(p)):
         pts = p[k] + _T[:, None] * (q[k] - p[k])
@@ -121,7 +113,7 @@ def route_is_free(p) -> bool:
 
 
 def sampled_free(w, f):
-    mins, maxs = solid(f)
+    mins, maxs = solid_boxes(f.mins, f.maxs)
     t = np.linspace(0, 1, 2001)[1:-1, None]
     return [not points_in_obstacles(mins, maxs, a + t * (b - a)).any()
             for a, b in zip(w[:-1], w[1:], strict=True)]
@@ -149,7 +141,7 @@ def test_segments_match_the_sampling_oracle_on_grid_fields():
         q = rng.integers(0, 11, (160, 3)) / 2
         q[:60, 0] = p[:60, 0]           # many segments in face planes, along edges
         q[:30, 1] = p[:30, 1]
-        assert np.array_equal(segments_clear_3d(p, q, f), sampled_clear(p, q, f))
+        assert np.array_equal(segments_clear(p, q, f), sampled_clear(p, q, f))
 
 
 def test_seams_of_every_kind_are_blocked():
@@ -157,32 +149,32 @@ def test_seams_of_every_kind_are_blocked():
     two = field([([0, 0, 0], [2, 2, 1]), ([1, 0, 1], [3, 2, 2])])
     p = np.array([[0.2, 1, 1], [1.5, 0.5, 1], [1.5, -1, 1], [2.5, 1, 1]], dtype=float)
     q = np.array([[0.9, 1, 1], [1.5, 1.5, 1], [1.5, 3, 1], [3.5, 1, 1]], dtype=float)
-    assert segments_clear_3d(p, q, two).tolist() == [True, False, False, True]
+    assert segments_clear(p, q, two).tolist() == [True, False, False, True]
     # four boxes round the edge x = y = 1: blocked along it; three or two diagonal: free
     quads = [([0, 0, 0], [1, 1, 2]), ([1, 0, 0], [2, 1, 2]), ([0, 1, 0], [1, 2, 2]),
              ([1, 1, 0], [2, 2, 2])]
     along = (np.array([[1.0, 1.0, 0.5]]), np.array([[1.0, 1.0, 1.5]]))
-    assert not segments_clear_3d(*along, field(quads))[0]
-    assert segments_clear_3d(*along, field(quads[:3]))[0]
-    assert segments_clear_3d(*along, field([quads[0], quads[3]]))[0]
+    assert not segments_clear(*along, field(quads))[0]
+    assert segments_clear(*along, field(quads[:3]))[0]
+    assert segments_clear(*along, field([quads[0], quads[3]]))[0]
     # running along a single box's edge or face, or through its corner, is allowed
     one = field([([0, 0, 0], [1, 1, 1])])
     p = np.array([[0, 0, -1], [-1, 0.5, 1], [-1, -1, -1]], dtype=float)
     q = np.array([[0, 0, 2], [2, 0.5, 1], [0, 0, 0]], dtype=float)
-    assert segments_clear_3d(p, q, one).all()
-    assert not segments_clear_3d(np.array([[-1.0, 0.5, 0.5]]), np.array([[2.0, 0.5, 0.5]]),
-                                 one)[0]
+    assert segments_clear(p, q, one).all()
+    assert not segments_clear(np.array([[-1.0, 0.5, 0.5]]), np.array([[2.0, 0.5, 0.5]]),
+                              one)[0]
 
 
 def test_direction_table_matches_small_steps():
     rng = np.random.default_rng(3)
     for _ in range(10):
         f = grid_field(rng, int(rng.integers(1, 6)))
-        mins, maxs = solid(f)
+        mins, maxs = solid_boxes(f.mins, f.maxs)
         pts = rng.integers(0, 11, (60, 3)) / 2
-        table = direction_blocked_3d(pts, mins, maxs)
+        table = direction_blocked(pts, mins, maxs)
         signs = np.array([(c // 9 - 1, (c // 3) % 3 - 1, c % 3 - 1) for c in range(27)])
-        assert np.array_equal(direction_code_3d(signs), np.arange(27))
+        assert np.array_equal(direction_code(signs), np.arange(27))
         for c, s in enumerate(signs):
             stepped = pts + 1e-3 * s[None, :]
             assert np.array_equal(table[:, c], points_in_obstacles(mins, maxs, stepped))
@@ -192,14 +184,14 @@ def test_graph_matches_a_brute_force_reference():
     rng = np.random.default_rng(11)
     for trial in range(8):
         f = grid_field(rng, int(rng.integers(2, 6)))
-        mins, maxs = solid(f)
+        mins, maxs = solid_boxes(f.mins, f.maxs)
         while True:
             s = rng.integers(0, 11, 3) / 2 - 0.5
             g = rng.integers(0, 11, 3) / 2 + 0.5
             if not points_in_obstacles(mins, maxs, np.stack([s, g])).any():
                 break
         spacing = (math.inf, 1.0)[trial % 2]
-        graph, _ = visibility_graph_3d(f, s, g, spacing=spacing, prune=False)
+        graph = visibility_graph(f, s, g, spacing=spacing, prune=False)
         pts = graph.points
         i, j = np.triu_indices(len(pts), 1)
         ref = sampled_clear(pts[i], pts[j], f)
@@ -213,7 +205,7 @@ def test_graph_matches_a_brute_force_reference():
                                lengths=np.linalg.norm(pts[j[ref]] - pts[i[ref]], axis=1),
                                start=0, goal=1, edges_unpruned=int(ref.sum()))
         lengths = []
-        for gr in (full, graph, visibility_graph_3d(f, s, g, spacing=spacing)[0]):
+        for gr in (full, graph, visibility_graph(f, s, g, spacing=spacing)):
             try:
                 lengths.append(dijkstra(gr, 0, 1)[1])
             except NoPath:
@@ -358,13 +350,14 @@ def test_extends_errors_are_typed(tmp_path):
 # --- turning limits in 3D -----------------------------------------------------------------
 
 def smooth_route_is_free(p) -> bool:
-    from shovel.planning.coarse.turning3d import _dense, route_enters_obstacles_3d
+    from shovel.planning.coarse.turning import route_enters_obstacles
+    from shovel.planning.coarse.turning3d import _dense
 
     segs = p.segments
-    if route_enters_obstacles_3d(segs, p.field).any():
+    if route_enters_obstacles(segs, p.field).any():
         return False
     pts = np.concatenate([_dense(s, 400) for s in segs])
-    mins, maxs = solid(p.field)
+    mins, maxs = solid_boxes(p.field.mins, p.field.maxs)
     lo, hi = p.field.bounds
     # deeper than rounding: arcs are tangent to faces where they join a leg lying in one
     return bool(not points_in_obstacles(mins + 1e-9, maxs - 1e-9, pts).any()
@@ -372,7 +365,8 @@ def smooth_route_is_free(p) -> bool:
 
 
 def check_smooth(p):
-    from shovel.planning.coarse.turning3d import _dense, segment_lengths_3d
+    from shovel.planning.coarse.turning import segment_lengths
+    from shovel.planning.coarse.turning3d import _dense
 
     segs = p.segments
     assert segs[0]["from"] == p.waypoints[0].tolist()
@@ -382,7 +376,7 @@ def check_smooth(p):
         da, db = _dense(a, 4000), _dense(b, 4000)
         ta, tb = da[-1] - da[-2], db[1] - db[0]
         assert ta @ tb / np.linalg.norm(ta) / np.linalg.norm(tb) > 1 - 1e-5
-    assert segment_lengths_3d(segs).sum() == pytest.approx(p.smooth_length, rel=1e-12)
+    assert segment_lengths(segs).sum() == pytest.approx(p.smooth_length, rel=1e-12)
     dense = np.concatenate([_dense(s, 4000) for s in segs])
     measured = np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1))
     assert measured == pytest.approx(p.smooth_length, rel=1e-6)
@@ -421,10 +415,11 @@ def test_a_larger_turning_radius_takes_another_route_in_the_truck_field():
 def test_turning_ellipsoid_from_the_three_axis_rig(capsys):
     from shovel.config import CONFIG_DIR
     from shovel.config.rig import load_config
-    from shovel.planning.coarse.turning3d import space_axis_limits, turn_shape_3d
+    from shovel.planning.coarse.space import space_of
+    from shovel.planning.coarse.turning import turn_shape
 
-    limits = space_axis_limits(load_config(CONFIG_DIR / "rig3d.toml"))
-    shape = turn_shape_3d(turn="ellipse", axis_limits=limits)
+    limits = space_of(3).axis_limits(load_config(CONFIG_DIR / "rig3d.toml"))
+    shape = turn_shape(turn="ellipse", axis_limits=limits, dim=3)
     assert shape.semi_axes == (2.5 ** 2 / 20, 20 ** 2 / 120, 4 ** 2 / 40)
     f = load_field("truck-3d")
     p = plan(f, turn="ellipse", axis_limits=limits)
@@ -440,7 +435,7 @@ def test_turning_ellipsoid_from_the_three_axis_rig(capsys):
     code, out = run_json(capsys, "truck-3d", "--turn", "ellipse", "--axis-limits", "1", "2")
     assert code == 2 and out["error"] == "invalid_config"
     with pytest.raises(Exception, match="three plane axes"):
-        space_axis_limits(load_config())
+        space_of(3).axis_limits(load_config())
 
 
 def test_arcs_against_boxes_match_sampling():

@@ -13,12 +13,12 @@ from shovel.config.errors import (
     OutOfBounds,
     StartInObstacle,
 )
+from shovel.planning.coarse.boxes import direction_blocked
 from shovel.planning.coarse.field import load_field, parse_field
 from shovel.planning.coarse.planner import plan, polyline_length
 from shovel.planning.coarse.search import dijkstra
 from shovel.planning.coarse.visibility import (
     VisibilityGraph,
-    direction_blocked,
     find_seams,
     segments_clear,
     visibility_graph,
@@ -217,8 +217,7 @@ def test_pruning_keeps_edges_at_the_start_and_goal():
 
 def test_direction_table_of_a_box_corner():
     f = field([([0, 0], [1, 1])])
-    seams = find_seams(f.mins, f.maxs)
-    t = direction_blocked(np.array([[1.0, 1.0]]), f.mins, f.maxs, seams)[0]
+    t = direction_blocked(np.array([[1.0, 1.0]]), f.mins, f.maxs)[0]
     # at the top-right corner only directions with dx < 0 and dy < 0 enter the box
     assert [i for i in range(9) if t[i]] == [0]
 
@@ -279,8 +278,7 @@ def test_pruning_an_extension_that_runs_along_a_seam():
     e = tuple(sorted((pts.index((4.0, 1.0)), pts.index((2.0, 1.0)))))
     assert e in {tuple(x) for x in g0.edges.tolist()}
     assert e not in {tuple(x) for x in g1.edges.tolist()}
-    t = direction_blocked(np.array([[2.0, 1.0]]), f.mins, f.maxs,
-                          find_seams(f.mins, f.maxs))[0]
+    t = direction_blocked(np.array([[2.0, 1.0]]), f.mins, f.maxs)[0]
     assert [i for i in range(9) if t[i]] == [0, 1, 2]   # every direction with dx < 0
 
 

@@ -93,6 +93,6 @@ def test_plot_draws_the_smooth_route(tmp_path, capsys):
 
 def test_plane_axis_limits_of_the_default_rig():
     from shovel.config.rig import load_config
-    from shovel.planning.coarse.turning import plane_axis_limits
+    from shovel.planning.coarse.space import space_of
 
-    assert plane_axis_limits(load_config()) == (2.5, 10.0, 20.0, 60.0)   # shoulder, z
+    assert space_of(2).axis_limits(load_config()) == (2.5, 10.0, 20.0, 60.0)   # shoulder, z

@@ -55,26 +55,27 @@ def run(args: argparse.Namespace) -> int:
     from shovel.daemon.jsonio import dumps
     from shovel.planning.coarse.field import load_field
     from shovel.planning.coarse.planner import plan
+    from shovel.planning.coarse.space import space_of
     from shovel.planning.coarse.turning import sample_route
 
     field = load_field(args.field)
-    limits = _turning_args(args, field.dim)
+    space = space_of(field.dim)
+    limits = _turning_args(args, space)
     try:
         result = plan(field, start=args.start, goal=args.goal, margin=args.margin,
                       radius=args.radius, turn=args.turn, axis_limits=limits,
-                      keep_unpruned=bool(args.plot) and field.dim == 2,
+                      keep_unpruned=bool(args.plot) and space.keep_unpruned,
                       edge_spacing=args.edge_spacing)
     except PlanningError as e:
         # a picture of why (e.g. fig. 4.7, the start inside a block) when asked for one
         if args.plot and not isinstance(e, InvalidField):
-            _plot_failure(field, args, e)
+            _plot_failure(field, space, args, e)
         raise
     picture = None
     if args.plot:
-        picture = _plot(result, field, args.plot)
-    if field.dim == 3:
-        from shovel.planning.coarse.turning3d import sample_route_3d as sample_route
-    samples = None if args.sample is None else sample_route(result.segments, args.sample)
+        picture = _plot(result, field, space, args.plot)
+    samples = None if args.sample is None else sample_route(result.segments, args.sample,
+                                                            field.dim)
     if args.json:
         out = result.to_json()
         if samples is not None:
@@ -91,9 +92,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _turning_args(args: argparse.Namespace, dim: int = 2):  # noqa: ANN202
+def _turning_args(args: argparse.Namespace, space):  # noqa: ANN001, ANN202
     """Check the turning options; the ellipse's axis limits (from the config if not
-    given as --axis-limits)."""
+    given as --axis-limits: the rig of the field's dimension, docs/field3d.md)."""
     import math
 
     from shovel.config.errors import InvalidConfig
@@ -111,19 +112,8 @@ def _turning_args(args: argparse.Namespace, dim: int = 2):  # noqa: ANN202
     if args.axis_limits is not None:
         return args.axis_limits
     from shovel.config.rig import load_config
-    from shovel.planning.coarse.turning import plane_axis_limits
 
-    if dim == 3:  # the three-axis rig (docs/field3d.md)
-        from shovel.planning.coarse.turning3d import space_axis_limits
-
-        return space_axis_limits(load_config(args.config or _rig3d_path()))
-    return plane_axis_limits(load_config(args.config))
-
-
-def _rig3d_path():  # noqa: ANN202
-    from shovel.config import CONFIG_DIR
-
-    return CONFIG_DIR / "rig3d.toml"
+    return space.axis_limits(load_config(args.config or space.rig_path()))
 
 
 def summary(result) -> str:  # noqa: ANN001 - a planner.Plan; kept import-free
@@ -147,46 +137,34 @@ def _turning_summary(result) -> str:  # noqa: ANN001
             f"{result.smooth_length:.6g}, {arcs} arcs")
 
 
-def _plot(result, field, out: str):  # noqa: ANN001, ANN202
+def _plot(result, field, space, out: str):  # noqa: ANN001, ANN202
     from shovel.config.errors import OutputError
-    from shovel.planning.coarse.plot import plot_plan
 
     try:
-        if result.field.dim == 3:
-            from shovel.planning.coarse.plot3d import plot_plan_3d
-
-            return plot_plan_3d(result, out, units=_plane_units(3), original=field)
-        return plot_plan(result, out, units=_plane_units(), original=field)
+        return space.plot_plan(result, out, units=_plane_units(space), original=field)
     except OSError as e:
         raise OutputError(f"cannot write the plot {out}: {e.strerror or e}") from None
 
 
-def _plot_failure(field, args: argparse.Namespace, error: Exception) -> None:  # noqa: ANN001
-    from shovel.planning.coarse.plot import plot_field
-    from shovel.planning.coarse.plot3d import plot_field_3d
-
+def _plot_failure(field, space, args: argparse.Namespace,  # noqa: ANN001
+                  error: Exception) -> None:
     try:
         grown = field.grown(args.margin).with_endpoints(args.start, args.goal)
-        draw = plot_field_3d if field.dim == 3 else plot_field
-        draw(grown, args.plot, title=f"{field.name}: {error.code}",  # type: ignore
-             units=_plane_units(field.dim))
+        space.plot_field(grown, args.plot, title=f"{field.name}: {error.code}",
+                         units=_plane_units(space))
         print(f"shovel plan: picture of the failure: {args.plot}", file=sys.stderr)
     except Exception:  # the failure itself is what the user must see, not the plot's
         pass
 
 
-def _plane_units(dim: int = 2) -> tuple[str, ...] | None:
-    """Axis labels from the default rig's plane (e.g. 'shoulder [deg]', 'z [mm]'); for a
-    3D field from the three-axis rig, config/rig3d.toml (docs/field3d.md)."""
+def _plane_units(space) -> tuple[str, ...] | None:  # noqa: ANN001
+    """Axis labels from the plane of the default rig of the field's dimension (e.g.
+    'shoulder [deg]', 'z [mm]'; for a 3D field config/rig3d.toml, docs/field3d.md)."""
     from shovel.config.errors import ShovelError
     from shovel.config.rig import load_config
 
     try:
-        if dim == 3:
-            cfg = load_config(_rig3d_path())
-            return tuple(f"{a} [{cfg.axes[a].units}]" for a in cfg.plane[:3])
-        cfg = load_config()
-        return tuple(f"{a} [{cfg.axes[a].units}]" for a in cfg.plane[:2])  # type: ignore
+        return space.axis_units(load_config(space.rig_path()))
     except (ShovelError, OSError, KeyError):  # cosmetic: never fail a plot on the config
         print("shovel plan: note: rig config not readable, plot axes unlabelled",
               file=sys.stderr)

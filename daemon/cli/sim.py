@@ -51,10 +51,10 @@ def run(args: argparse.Namespace) -> int:
     from shovel.planning.study.sim import SimOptions, plot, simulate
 
     fld = load_field(args.field)
-    if args.config is None and fld.dim == 3:  # the three-axis rig (docs/field3d.md)
-        from shovel.config import CONFIG_DIR
+    if args.config is None:  # the rig of the field's dimension (3D: docs/field3d.md)
+        from shovel.planning.coarse.space import space_of
 
-        args.config = CONFIG_DIR / "rig3d.toml"
+        args.config = space_of(fld.dim).rig_path()
     cfg = load_config(args.config)
     opts = SimOptions(dt=args.dt, horizon=args.horizon, control_horizon=args.control_horizon,
                       weights=None if args.weights is None else parse_weights(args.weights),

@@ -1,10 +1,14 @@
 """The coarse planner: obstacle field, start and goal in, the shortest route out (§4.1-4.2, §4.6).
 
 ``plan()`` grows the obstacles by the margin (§6, fig. 6.1), checks the start and the
-goal (fig. 4.7), builds the pruned visibility graph (§4.1) and runs Dijkstra (§4.2).
-The route is the polyline of the visited corners; its reported length is that
-polyline's length. Every failure is a typed :class:`~shovel.config.errors.PlanningError`
-with one of the contract's codes.
+goal (fig. 4.7), builds the pruned visibility graph (§4.1) and runs Dijkstra (§4.2) — or,
+with a turning limit, the modified reverse Dijkstra (§4.3-4.5). The route is the polyline
+of the visited corners; its reported length is that polyline's length. Every failure is a
+typed :class:`~shovel.config.errors.PlanningError` with one of the contract's codes.
+
+One planner for both dimensions: a 3D field (beyond the report, §8) takes the same steps
+with the space's pieces (:mod:`.space`), and its result is a
+:class:`~shovel.planning.coarse.planner3d.Plan3D`.
 """
 
 from __future__ import annotations
@@ -18,8 +22,9 @@ import numpy as np
 from shovel.config.errors import InvalidField, NoPath
 from shovel.planning.coarse.field import Field, check_endpoints
 from shovel.planning.coarse.search import dijkstra
-from shovel.planning.coarse.turning import turn_shape, turning_dijkstra
-from shovel.planning.coarse.visibility import VisibilityGraph, require_2d, visibility_graph
+from shovel.planning.coarse.space import space_of
+from shovel.planning.coarse.turning import turn_shape
+from shovel.planning.coarse.visibility import VisibilityGraph, visibility_graph
 
 
 @dataclass
@@ -28,7 +33,7 @@ class Plan:
 
     Attributes
     ----------
-    waypoints : (K, 2) start, the corners visited, goal.
+    waypoints : (K, dim) start, the corners visited, goal.
     length : length of the waypoint polyline (field units).
     nodes : nodes of the visibility graph (corners kept, start and goal).
     edges : edges of the visibility graph before pruning (fig. 4.1a); -1 if not counted.
@@ -61,6 +66,23 @@ class Plan:
                 "smooth_length": float(self.smooth_length),
                 "segments": self.segments,
                 **({"turn": self.turning.shape.to_json()} if self.turning else {})}
+
+    # what a plan in space does differently (planner3d.Plan3D overrides these)
+
+    @staticmethod
+    def bends(waypoints: np.ndarray) -> np.ndarray:
+        """The route's waypoints as reported (in the plane every corner visited is one)."""
+        return waypoints
+
+    @staticmethod
+    def no_route_hint(graph: VisibilityGraph) -> str:
+        """What to add to the message when the graph joins no route."""
+        return ""
+
+    @classmethod
+    def found(cls, route_nodes: list[int], **fields: Any) -> Plan:
+        """The plan of a route through ``route_nodes`` of ``fields["graph"]``."""
+        return cls(**fields)
 
 
 def polyline_length(points: np.ndarray) -> float:
@@ -97,36 +119,37 @@ def resolve_endpoints(field: Field, start: Any = None,
 def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
          radius: float = 0.0, turn: str = "circle", axis_limits: Any = None,
          keep_unpruned: bool = False, count_unpruned: bool = True,
-         prune: bool = True, eps: float | None = None, **kw: Any) -> Plan:
+         prune: bool = True, eps: float | None = None, edge_spacing: float | None = None,
+         **kw: Any) -> Plan:
     """Plan the shortest collision-free route from ``start`` to ``goal`` (§4.1-4.2).
 
     Parameters
     ----------
-    field : the obstacle field (as loaded; the margin is applied here).
-    start, goal : (2,) points; default the field's own.
+    field : the obstacle field (as loaded; the margin is applied here), 2D or 3D.
+    start, goal : (dim,) points; default the field's own.
     margin : grow every obstacle by this much on each side (§6, fig. 6.1).
     radius, turn, axis_limits : the turning limits of §4.3-4.5: a turning circle of
         ``radius`` (0: none), or ``turn="ellipse"`` with ``axis_limits`` = (vx, ax, vy, ay)
-        (see :func:`~shovel.planning.coarse.turning.turn_shape`); then the route is the one the
-        modified reverse Dijkstra finds (:func:`~shovel.planning.coarse.turning.turning_dijkstra`).
+        (in 3D six numbers, or the semi-axes; see
+        :func:`~shovel.planning.coarse.turning.turn_shape`); then the route is the one the
+        modified reverse Dijkstra finds (:func:`~shovel.planning.coarse.turning.turning_dijkstra`,
+        in 3D :func:`~shovel.planning.coarse.turning3d.turning_dijkstra_3d`).
     keep_unpruned : keep the graph before pruning in ``plan.graph.unpruned`` (plots).
     count_unpruned : count the graph before pruning exactly (``Plan.edges``); False
         skips the pairs pruning removes anyway (faster; ``edges`` is then -1).
     prune, eps : see :func:`~shovel.planning.coarse.visibility.visibility_graph`.
+    edge_spacing : 3D fields: the spacing ``h`` of the points along the box edges
+        (default: every edge in
+        :data:`~shovel.planning.coarse.visibility3d.DEFAULT_PIECES` pieces; ``inf``:
+        corners only). Unused in the plane, where routes bend only at corners.
 
     Raises
     ------
     InvalidField, OutOfBounds, StartInObstacle, GoalInObstacle, NoPath
     """
-    if field.dim == 3:  # beyond the report (§8): the 3D planner, planning/coarse/planner3d.py
-        from shovel.planning.coarse.planner3d import plan_3d
-
-        return plan_3d(field, start, goal, margin=margin, radius=radius, turn=turn,
-                       axis_limits=axis_limits, keep_unpruned=keep_unpruned,
-                       count_unpruned=count_unpruned, prune=prune, eps=eps, **kw)
-    kw.pop("edge_spacing", None)  # 2D routes bend only at corners: exact without edge points
     if kw:
         raise TypeError(f"plan() got unexpected keyword argument(s) {', '.join(sorted(kw))}")
+    space = space_of(field.dim)
     try:
         radius = float(radius)
     except (TypeError, ValueError):
@@ -134,36 +157,37 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     if not np.isfinite(radius) or radius < 0:
         raise InvalidField(f"{field.source}: radius must be a finite number >= 0, "
                            f"got {radius}")
-    shape = turn_shape(radius, turn, axis_limits)   # None: straight lines only
+    shape = turn_shape(radius, turn, axis_limits, dim=field.dim)   # None: straight lines
     grown = field.grown(margin)
     grown, s, g = resolve_endpoints(grown, start, goal)
-    require_2d(grown)
     check_endpoints(grown, s, g)
     graph = visibility_graph(grown, s, g, prune=prune, eps=eps, keep_unpruned=keep_unpruned,
-                             count_unpruned=count_unpruned)
+                             count_unpruned=count_unpruned, spacing=edge_spacing)
+    result = space.plan_class
     try:
         path, _ = dijkstra(graph, graph.start, graph.goal)
     except NoPath:
         grown_note = f" with the obstacles grown by {grown.margin:g}" if grown.margin else ""
         raise NoPath(f"{field.source}: no collision-free route from {_fmt(s)} to "
-                     f"{_fmt(g)}{grown_note}") from None
-    waypoints = _drop_repeats(graph.points[path])
-    length = polyline_length(waypoints)
+                     f"{_fmt(g)}{grown_note}{result.no_route_hint(graph)}") from None
     if not prune:
         edges_pruned = 0
     elif graph.edges_unpruned < 0:      # not counted (count_unpruned=False)
         edges_pruned = -1
     else:
         edges_pruned = graph.edges_unpruned - len(graph.edges)
+    common = dict(nodes=graph.n_nodes, edges=graph.edges_unpruned, edges_pruned=edges_pruned,
+                  graph=graph, field=grown)
     if shape is not None:   # turning limits: the modified reverse Dijkstra (§4.3-4.5)
-        route = turning_dijkstra(graph, grown, shape)
-        return Plan(waypoints=route.waypoints, length=route.length, nodes=graph.n_nodes,
-                    edges=graph.edges_unpruned, edges_pruned=edges_pruned, graph=graph,
-                    field=grown, segments=route.segments, smooth_length=route.smooth_length,
-                    radius=radius, turning=route)
-    return Plan(waypoints=waypoints, length=length, nodes=graph.n_nodes,
-                edges=graph.edges_unpruned, edges_pruned=edges_pruned, graph=graph,
-                field=grown, segments=line_segments(waypoints), smooth_length=length)
+        route = space.turning_dijkstra(graph, grown, shape)
+        return result.found(route.nodes, waypoints=result.bends(route.waypoints),
+                            length=route.length, segments=route.segments,
+                            smooth_length=route.smooth_length, radius=radius,
+                            turning=route, **common)
+    waypoints = result.bends(_drop_repeats(graph.points[path]))
+    length = polyline_length(waypoints)
+    return result.found(path, waypoints=waypoints, length=length,
+                        segments=line_segments(waypoints), smooth_length=length, **common)
 
 
 def _drop_repeats(points: np.ndarray) -> np.ndarray:

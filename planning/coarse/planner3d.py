@@ -1,34 +1,25 @@
-"""The coarse planner in a 3D field: the shovel's swing, crowd and hoist at once.
+"""What a plan in a 3D field reports beyond the plane's: the edge points and the bends.
 
-Beyond the report (§8). :func:`plan_3d` is what :func:`~shovel.planning.coarse.planner.plan`
-runs for a field of ``dim == 3``: grow the boxes by the margin (§6, fig. 6.1), check the
-start and the goal (fig. 4.7), build the 3D visibility graph over corners and edge
-points (:mod:`.visibility3d`), and run Dijkstra (§4.2) — or, with a turning limit, the
-modified reverse Dijkstra with turning ellipsoids (:mod:`.turning3d`, §4.3-4.5).
+Beyond the report (§8). :func:`~shovel.planning.coarse.planner.plan` plans in a 3D field
+as in the plane — grow the boxes by the margin (§6, fig. 6.1), check the start and the
+goal (fig. 4.7), build the visibility graph (over corners and edge points,
+:mod:`.visibility3d`) and run Dijkstra (§4.2), or with a turning limit the modified
+reverse Dijkstra with turning ellipsoids (:mod:`.turning3d`, §4.3-4.5) — and returns a
+:class:`Plan3D`: the route with its bends only (a route running along a box edge passes
+the edge points on it) and the edge spacing that bounds its error.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from shovel.config.errors import InvalidField, NoPath
-from shovel.planning.coarse.field import Field, check_endpoints
-from shovel.planning.coarse.planner import (
-    Plan,
-    _drop_repeats,
-    _fmt,
-    line_segments,
-    polyline_length,
-    resolve_endpoints,
-)
-from shovel.planning.coarse.search import dijkstra
-from shovel.planning.coarse.turning3d import turn_shape_3d, turning_dijkstra_3d
-from shovel.planning.coarse.visibility import VisibilityGraph, _divided, _power_of_two_scale
-from shovel.planning.coarse.visibility3d import Nodes3D, check_spacing, visibility_graph_3d
+from shovel.planning.coarse.planner import Plan
+from shovel.planning.coarse.visibility import VisibilityGraph
+from shovel.planning.coarse.visibility3d import Nodes3D
 
 
 @dataclass
@@ -59,90 +50,22 @@ class Plan3D(Plan):
         out["bends_on_edges"] = int(self.bends_on_edges)
         return out
 
+    @staticmethod
+    def bends(waypoints: np.ndarray) -> np.ndarray:
+        """The waypoints where the route bends (:func:`merge_straight`)."""
+        return merge_straight(waypoints)
 
-def plan_3d(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
-            radius: float = 0.0, turn: str = "circle", axis_limits: Any = None,
-            keep_unpruned: bool = False, count_unpruned: bool = True, prune: bool = True,
-            eps: float | None = None, edge_spacing: float | None = None,
-            **kw: Any) -> Plan3D:
-    """Plan the shortest collision-free route through a 3D field (report §4 in 3D, §8).
+    @staticmethod
+    def no_route_hint(graph: VisibilityGraph) -> str:
+        return (f" through the 3D graph ({graph.node_set.describe()}; a finer "
+                f"--edge-spacing may find one)")
 
-    Parameters
-    ----------
-    field : a 3D obstacle field (as loaded; the margin is applied here).
-    start, goal : (3,) points; default the field's own.
-    margin : grow every box by this much on each side (§6, fig. 6.1).
-    radius, turn, axis_limits : the turning limit: a sphere of ``radius`` (``turn=
-        "circle"``) or the ellipsoid of the three axes' stopping distances (``turn=
-        "ellipse"``, ``axis_limits`` = ``(v1, a1, v2, a2, v3, a3)`` or the semi-axes
-        ``(s1, s2, s3)``) — see :mod:`.turning3d`.
-    keep_unpruned, count_unpruned, prune, eps : as for the 2D planner.
-    edge_spacing : the spacing ``h`` of the points along the box edges (default: every
-        edge in :data:`~shovel.planning.coarse.visibility3d.DEFAULT_PIECES` pieces; ``inf``:
-        corners only).
-
-    Raises
-    ------
-    InvalidField, OutOfBounds, StartInObstacle, GoalInObstacle, NoPath
-    """
-    if kw:
-        raise TypeError(f"plan() got unexpected keyword argument(s) {', '.join(sorted(kw))}")
-    radius = float(radius)
-    if not np.isfinite(radius) or radius < 0:
-        raise InvalidField(f"{field.source}: radius must be a finite number >= 0, "
-                           f"got {radius}")
-    shape = turn_shape_3d(radius, turn, axis_limits)     # None: straight lines only
-    grown = field.grown(margin)
-    grown, s, g = resolve_endpoints(grown, start, goal)
-    if grown.dim != 3:
-        raise InvalidField(f"{field.source}: expected a 3D field, got {grown.dim}D")
-    check_endpoints(grown, s, g)
-    spacing = check_spacing(edge_spacing, grown)
-    # work on the field divided by a power of two near its size: exact, so every equality
-    # the segment test relies on survives, and no square over- or underflows
-    scale = _power_of_two_scale(grown, s, g)
-    graph, nodes = visibility_graph_3d(
-        _divided(grown, scale), s / scale, g / scale,
-        spacing=None if spacing is None else spacing / scale, prune=prune,
-        eps=None if eps is None else eps / scale, keep_unpruned=keep_unpruned,
-        count_unpruned=count_unpruned)
-    graph, nodes = _times(graph, nodes, scale)
-    edges_pruned = graph.edges_unpruned - graph.edges.shape[0] \
-        if graph.edges_unpruned >= 0 and prune else (0 if not prune else -1)
-    common = dict(nodes=graph.n_nodes, edges=graph.edges_unpruned,
-                  edges_pruned=edges_pruned, graph=graph, field=grown,
-                  edge_spacing=nodes.spacing, edge_spacing_rule=nodes.describe(),
-                  edge_nodes=int(nodes.on_edge.sum()))
-    if shape is not None:
-        route = turning_dijkstra_3d(graph, grown, shape)
-        return Plan3D(waypoints=merge_straight(route.waypoints), length=route.length,
-                      segments=route.segments, smooth_length=route.smooth_length,
-                      radius=radius, turning=route,
-                      bends_on_edges=_bends_on_edges(route.nodes, nodes), **common)
-    try:
-        path, _ = dijkstra(graph, graph.start, graph.goal)
-    except NoPath:
-        grown_note = f" with the obstacles grown by {grown.margin:g}" if grown.margin else ""
-        raise NoPath(f"{field.source}: no collision-free route from {_fmt(s)} to "
-                     f"{_fmt(g)}{grown_note} through the 3D graph ({nodes.describe()}; a "
-                     f"finer --edge-spacing may find one)") from None
-    waypoints = merge_straight(_drop_repeats(graph.points[path]))
-    length = polyline_length(waypoints)
-    return Plan3D(waypoints=waypoints, length=length, segments=line_segments(waypoints),
-                  smooth_length=length, bends_on_edges=_bends_on_edges(path, nodes),
-                  **common)
-
-
-def _times(graph: VisibilityGraph, nodes: Nodes3D,
-           scale: float) -> tuple[VisibilityGraph, Nodes3D]:
-    """The graph and nodes of the divided field back in field units (exact: a power of 2)."""
-    if scale == 1.0:
-        return graph, nodes
-    graph = replace(graph, points=graph.points * scale, lengths=graph.lengths * scale,
-                    _adjacency=None)
-    nodes = replace(nodes, points=nodes.points * scale, spacing=nodes.spacing * scale,
-                    requested=None if nodes.requested is None else nodes.requested * scale)
-    return graph, nodes
+    @classmethod
+    def found(cls, route_nodes: list[int], **fields: Any) -> Plan3D:
+        nodes = fields["graph"].node_set
+        return cls(**fields, edge_spacing=nodes.spacing, edge_spacing_rule=nodes.describe(),
+                   edge_nodes=int(nodes.on_edge.sum()),
+                   bends_on_edges=_bends_on_edges(route_nodes, nodes))
 
 
 def _bends_on_edges(path: list[int], nodes: Nodes3D) -> int:

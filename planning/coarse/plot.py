@@ -2,7 +2,9 @@
 
 Like the report's figures: fig. 4.1a (the visibility graph), fig. 4.1b (obsolete
 connections discarded) and figs. 4.6-4.10 (the route; the start as a small circle, the
-goal as a star).
+goal as a star); and a closed-loop simulation in the plane (:func:`plot_sim`). The
+helpers :func:`pyplot`, :func:`save` and :func:`padded_extent` serve the pictures in
+space too (:mod:`.plot3d`). matplotlib is imported inside the functions that draw.
 """
 
 from __future__ import annotations
@@ -15,6 +17,37 @@ import numpy as np
 from shovel.planning.coarse.planner import Plan
 
 AXIS_LABELS = ("x", "y")
+
+
+def pyplot() -> Any:
+    """matplotlib's ``pyplot`` on the file-only Agg backend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save(fig: Any, out: str | Path, dpi: float | None = None) -> Path:
+    """Write ``fig`` to ``out`` (PNG; its folder made if missing) and close it."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if dpi is None:
+        fig.savefig(out)
+    else:
+        fig.savefig(out, dpi=dpi)
+    pyplot().close(fig)
+    return out
+
+
+def padded_extent(points: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The corners ``lo``, ``hi`` of the box holding ``points`` (arrays of rows), padded by
+    4 % of its size on every axis."""
+    allp = np.concatenate([np.atleast_2d(p) for p in points if np.size(p)])
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = 0.04 * np.maximum(hi - lo, 1e-9)
+    return lo - pad, hi + pad
 
 
 def _draw_field(ax: Any, plan: Plan, original: Any = None) -> None:
@@ -64,11 +97,9 @@ def _frame(ax: Any, plan: Plan, units: tuple[str, str] | None) -> None:
         pts.append(f.bounds)
     if f.n:
         pts += [f.mins, f.maxs]
-    allp = np.concatenate(pts)
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    pad = 0.04 * np.maximum(hi - lo, 1e-9)
-    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    lo, hi = padded_extent(pts)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     names = units or ("", "")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
@@ -84,11 +115,7 @@ def plot_plan(plan: Plan, out: str | Path, title: str | None = None,
     ``plan.graph.unpruned`` must hold the edges before pruning (plan with
     ``keep_unpruned=True``); ``original`` is the field before the margin, drawn darker.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     g = plan.graph
     fig, axes = plt.subplots(1, 2, figsize=(13, 6), sharex=True, sharey=True,
                              layout="constrained")
@@ -112,23 +139,15 @@ def plot_plan(plan: Plan, out: str | Path, title: str | None = None,
     axes[1].legend(loc="best", fontsize=8)
     grown = f" (obstacles grown by {plan.field.margin:g})" if plan.field.margin else ""
     fig.suptitle(title or plan.field.name + grown)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, out, dpi=110)
 
 
 def plot_field(field: Any, out: str | Path, start: Any = None, goal: Any = None,
                title: str | None = None, units: tuple[str, str] | None = None) -> Path:
     """Draw a field without a route (e.g. when planning failed, fig. 4.7)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    fig, ax = plt.subplots(figsize=(7, 6), layout="constrained")
+    fig, ax = pyplot().subplots(figsize=(7, 6), layout="constrained")
     pts = [field.mins, field.maxs]
     if field.bounds is not None:
         (x0, y0), (x1, y1) = field.bounds
@@ -143,17 +162,53 @@ def plot_field(field: Any, out: str | Path, start: Any = None, goal: Any = None,
             pts.append(p[None])
     if s is not None and g is not None:
         _draw_ends(ax, s, g)
-    allp = np.concatenate([np.atleast_2d(p) for p in pts if np.size(p)])
-    lo, hi = allp.min(axis=0), allp.max(axis=0)
-    pad = 0.04 * np.maximum(hi - lo, 1e-9)
-    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    lo, hi = padded_extent(pts)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     if units:
         ax.set_xlabel(units[0])
         ax.set_ylabel(units[1])
     ax.set_title(title or field.name)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save(fig, out, dpi=110)
+
+
+def plot_sim(result: Any, out: str | Path) -> Path:
+    """Draw a closed-loop simulation in the plane
+    (:func:`~shovel.planning.study.sim.simulate`) to a PNG: the field (original boxes
+    filled, grown outlines dashed), the coarse route, the references and the
+    trajectory."""
+    from matplotlib.patches import Rectangle
+
+    f = result.field
+    fig, ax = pyplot().subplots(figsize=(8, 6), dpi=120)
+    grown = getattr(result.plan, "field", None)
+    for lo, hi in zip(f.mins, f.maxs, strict=True):
+        ax.add_patch(Rectangle(lo, *(hi - lo), facecolor="0.55", edgecolor="0.3", lw=0.8))
+    if grown is not None and getattr(grown, "margin", 0.0):
+        for lo, hi in zip(grown.mins, grown.maxs, strict=True):
+            ax.add_patch(Rectangle(lo, *(hi - lo), fill=False, edgecolor="0.4", lw=0.6,
+                                   ls="--"))
+    wp = np.asarray(result.plan.waypoints)
+    ax.plot(wp[:, 0], wp[:, 1], "o--", color="tab:blue", ms=4, lw=1, label="coarse route")
+    if result.references:
+        r = np.concatenate(result.references)
+        ax.plot(r[:, 0], r[:, 1], ".", color="tab:orange", ms=2, alpha=0.4,
+                label="references")
+    ax.plot(result.samples[:, 0], result.samples[:, 1], "-", color="tab:red", lw=1.2,
+            label="trajectory (plant)")
+    ax.plot(*wp[0], "o", color="k", ms=6, mfc="none")
+    ax.plot(*wp[-1], "*", color="k", ms=10)
+    if f.bounds is not None:
+        ax.set_xlim(f.bounds[0][0], f.bounds[1][0])
+        ax.set_ylim(f.bounds[0][1], f.bounds[1][1])
+    ax.set_aspect("auto")
+    ax.set_xlabel(result.axis_labels[0])
+    ax.set_ylabel(result.axis_labels[1])
+    j = result.to_json()
+    ax.set_title(f"{f.name}: {'reached' if result.reached else 'not reached'} in "
+                 f"{result.steps} steps ({result.sim_time_s:.2f} s), "
+                 f"{'COLLIDED' if result.collided else 'no collision'}, "
+                 f"p99 solve {j['p99_solve_ms']:.2f} ms", fontsize=9)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    return save(fig, out)

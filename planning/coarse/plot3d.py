@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from shovel.planning.coarse.plot import padded_extent, pyplot, save
+
 #: The projections drawn: (horizontal axis, vertical axis) of the field's coordinates.
 PROJECTIONS = ((0, 1), (0, 2), (1, 2))
 AXIS_LABELS = ("x", "y", "z")
@@ -29,14 +31,9 @@ def box_faces(lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
 
 
 def _extent(field: Any, points: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    pts = [p for p in points if p is not None and np.size(p)]
     if field.bounds is not None:
-        lo, hi = field.bounds[0].copy(), field.bounds[1].copy()
-    else:
-        allp = np.concatenate([np.atleast_2d(p) for p in pts] + [field.mins, field.maxs])
-        lo, hi = allp.min(axis=0), allp.max(axis=0)
-    pad = 0.04 * np.maximum(hi - lo, 1e-9)
-    return lo - pad, hi + pad
+        return padded_extent([field.bounds])
+    return padded_extent([p for p in points if p is not None] + [field.mins, field.maxs])
 
 
 def _clip(field: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -124,16 +121,11 @@ def plot_field_3d(field: Any, out: str | Path, route: np.ndarray | None = None,
     """Draw a 3D field (and a route through it, if given) to ``out`` (PNG): a perspective
     view and the projections on the three coordinate planes. ``lines`` are more
     ``(points (K, 3), matplotlib style)`` to draw (e.g. a simulated trajectory)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     labels = tuple(units) if units else AXIS_LABELS
     s = field.start if start is None else np.asarray(start, dtype=float)
     g = field.goal if goal is None else np.asarray(goal, dtype=float)
     lo, hi = _extent(field, [route, s, g])
-    fig = plt.figure(figsize=(12, 10), layout="constrained")
+    fig = pyplot().figure(figsize=(12, 10), layout="constrained")
     ax3 = fig.add_subplot(2, 2, 1, projection="3d")
     _draw_3d(ax3, field, route, s, g, lo, hi, labels, lines)
     for k, axes in enumerate(PROJECTIONS):
@@ -142,11 +134,7 @@ def plot_field_3d(field: Any, out: str | Path, route: np.ndarray | None = None,
         if k == 0:
             ax.legend(loc="best", fontsize=8)
     fig.suptitle(title or field.name)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save(fig, out, dpi=100)
 
 
 def plot_plan_3d(plan: Any, out: str | Path, title: str | None = None,
@@ -168,10 +156,10 @@ def plot_plan_3d(plan: Any, out: str | Path, title: str | None = None,
 def _dense_route(plan: Any) -> np.ndarray:
     """The route to draw: the smooth route sampled when it has arcs, else the waypoints."""
     if any(s.get("type") != "line" for s in plan.segments):
-        from shovel.planning.coarse.turning3d import sample_route_3d
+        from shovel.planning.coarse.turning import sample_route
 
         total = max(plan.smooth_length, 1e-12)
-        return sample_route_3d(plan.segments, total / 1500)
+        return sample_route(plan.segments, total / 1500, 3)
     return plan.waypoints
 
 

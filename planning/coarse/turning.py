@@ -74,8 +74,10 @@ from typing import Any
 
 import numpy as np
 
-from shovel.config.errors import InvalidConfig, InvalidField, NoPath
+from shovel.config.errors import InvalidConfig, NoPath
+from shovel.planning.coarse.boxes import bounds_as_boxes
 from shovel.planning.coarse.search import dijkstra
+from shovel.planning.coarse.space import space_of
 from shovel.planning.coarse.visibility import Adjacency
 
 TWO_PI = 2.0 * math.pi
@@ -91,12 +93,13 @@ QUADRANTS = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float)
 
 @dataclass(frozen=True)
 class TurnShape:
-    """The turning limit: a circle of radius ``r`` or an axis-aligned ellipse (§4.3, §4.5).
+    """The turning limit: a circle of radius ``r`` or an axis-aligned ellipse (§4.3, §4.5);
+    in a 3D field a sphere or an ellipsoid.
 
-    ``semi_axes`` are ``(sx, sy)`` in field units; a circle has ``sx == sy == r``.
+    ``semi_axes`` are one per axis of the field, in field units; a circle has them equal.
     """
 
-    semi_axes: tuple[float, float]
+    semi_axes: tuple[float, ...]
     kind: str = "circle"
 
     @property
@@ -105,13 +108,13 @@ class TurnShape:
 
     @property
     def is_circle(self) -> bool:
-        return self.semi_axes[0] == self.semi_axes[1]
+        return len(set(self.semi_axes)) == 1
 
     def describe(self) -> str:
         if self.kind == "circle":
             return f"turning radius {self.semi_axes[0]:g}"
-        return (f"turning ellipse with semi-axes {self.semi_axes[0]:g} x "
-                f"{self.semi_axes[1]:g}")
+        name = space_of(len(self.semi_axes)).ellipse
+        return f"turning {name} with semi-axes " + " x ".join(f"{v:g}" for v in self.semi_axes)
 
     def to_json(self) -> dict:
         if self.kind == "circle":
@@ -129,21 +132,15 @@ def stopping_semi_axes(vx: float, ax: float, vy: float, ay: float) -> tuple[floa
     return (vx * vx / (2.0 * ax), vy * vy / (2.0 * ay))
 
 
-def plane_axis_limits(cfg: Any) -> tuple[float, float, float, float]:
-    """``(vx, ax, vy, ay)``: maximum velocity and acceleration of a rig configuration's
-    two plane axes (``[axes.NAME] max_velocity, max_acceleration``, engineering units)."""
-    first, second = (cfg.axes[name] for name in cfg.plane[:2])
-    return (first.max_velocity, first.max_acceleration, second.max_velocity,
-            second.max_acceleration)
-
-
-def turn_shape(radius: float = 0.0, turn: str = "circle",
-               axis_limits: Any = None) -> TurnShape | None:
+def turn_shape(radius: float = 0.0, turn: str = "circle", axis_limits: Any = None,
+               dim: int = 2) -> TurnShape | None:
     """The :class:`TurnShape` a planning request asks for, or ``None`` for straight lines.
 
     ``turn="circle"`` uses ``radius`` (0 means no turning limit); ``turn="ellipse"`` uses
-    ``axis_limits`` = ``(vx, ax, vy, ay)`` (maximum velocity and acceleration of the two
-    plane axes, in field units) or the semi-axes ``(sx, sy)`` directly.
+    ``axis_limits``: in the plane ``(vx, ax, vy, ay)`` (maximum velocity and acceleration
+    of the two plane axes, in field units) or the semi-axes ``(sx, sy)`` directly
+    (:func:`ellipse_semi_axes`); in a 3D field (``dim=3``) six numbers or three semi-axes
+    (:func:`~shovel.planning.coarse.turning3d.ellipsoid_semi_axes`).
     """
     if turn not in ("circle", "ellipse"):
         raise InvalidConfig(f"turn must be 'circle' or 'ellipse', got {turn!r}")
@@ -151,14 +148,20 @@ def turn_shape(radius: float = 0.0, turn: str = "circle",
         r = float(radius)
         if not math.isfinite(r) or r < 0:
             raise InvalidConfig(f"turning radius must be a finite number >= 0, got {radius!r}")
-        return TurnShape((r, r), "circle") if r > 0 else None
+        return TurnShape((r,) * dim, "circle") if r > 0 else None
+    return TurnShape(space_of(dim).turn_ellipse(radius, axis_limits), "ellipse")
+
+
+def ellipse_semi_axes(radius: float, axis_limits: Any) -> tuple[float, float]:
+    """The turning ellipse's semi-axes from ``axis_limits`` = ``(vx, ax, vy, ay)``
+    (:func:`stopping_semi_axes`) or ``(sx, sy)``; ``radius`` is not used (§4.5)."""
     if axis_limits is None:
         raise InvalidConfig("turn 'ellipse' needs the axis limits (VX AX VY AY)")
     lim = [float(v) for v in axis_limits]
     if len(lim) == 4:
-        return TurnShape(stopping_semi_axes(*lim), "ellipse")
+        return stopping_semi_axes(*lim)
     if len(lim) == 2 and all(math.isfinite(v) and v > 0 for v in lim):
-        return TurnShape((lim[0], lim[1]), "ellipse")
+        return (lim[0], lim[1])
     raise InvalidConfig(f"axis limits must be VX AX VY AY (all > 0), got {axis_limits!r}")
 
 
@@ -268,18 +271,6 @@ def _pairs_enter(c, r, phi0, sweep, sense, lo, hi, tol):
     cols = np.arange(c.shape[0])
     points = np.stack([px[first, cols], py[first, cols]], axis=1)
     return any_inside, points
-
-
-def bounds_as_boxes(bounds: np.ndarray | None, reach: float) -> tuple[np.ndarray, np.ndarray]:
-    """Four boxes covering the outside of ``bounds`` out to ``reach`` beyond them, so that
-    "stays within the closed bounds" becomes "enters none of these boxes"."""
-    if bounds is None:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    (x0, y0), (x1, y1) = bounds
-    w = float(reach)
-    mins = np.array([[x0 - w, y0 - w], [x1, y0 - w], [x0 - w, y0 - w], [x0 - w, y1]])
-    maxs = np.array([[x0, y1 + w], [x1 + w, y1 + w], [x1 + w, y0], [x1 + w, y1 + w]])
-    return mins, maxs
 
 
 def arcs_leave_bounds(centers: np.ndarray, radii: Any, start_angles: np.ndarray,
@@ -501,6 +492,82 @@ class StateGraph:
         return self.adjacency
 
 
+@dataclass
+class States:
+    """The search states of §4.4: a node with its sense of turning round it.
+
+    A convex corner has two states, one heading each way round it at the reference point
+    (``u`` the corner's inward bisector, ``h`` the heading, in the normalized plane); the
+    start and the goal have one free state each (``u`` and ``h`` NaN). States are sorted
+    by node: those of node ``n`` are ``offset[n] .. offset[n] + count[n] - 1``; ``flip[k]``
+    is the state of the same corner with the opposite heading (time reversal).
+    """
+
+    node: np.ndarray
+    u: np.ndarray
+    h: np.ndarray
+    free: np.ndarray
+    flip: np.ndarray
+    count: np.ndarray
+    offset: np.ndarray
+    start: int
+    goal: int
+
+
+@dataclass
+class Connections:
+    """The directed connections of the graph (each edge both ways, ``e`` and ``rev[e]``)
+    and one *half-turn row* per (state at the tail, connection): the turn out of that
+    state onto the connection (§4.4 step 4), with ``ok`` (feasible on its own: it fits,
+    within half a turn a circle, and its arcs enter no obstacle and stay in the bounds,
+    step 7 (ii)), ``s`` (where it rejoins the connection, from the tail, normalized units)
+    and ``arc_length`` (true length of its arcs). Free states' rows do not turn."""
+
+    tail: np.ndarray
+    head: np.ndarray
+    rev: np.ndarray
+    true_len: np.ndarray
+    unit_len: np.ndarray
+    per_unit: np.ndarray
+    row_start: np.ndarray
+    row_edge: np.ndarray
+    turn_rows: np.ndarray
+    turns: HalfTurns
+    ok: np.ndarray
+    s: np.ndarray
+    arc_length: np.ndarray
+
+
+@dataclass
+class TurningGraph:
+    """The state graph of the modified reverse Dijkstra (§4.4), built before the search.
+
+    Transition ``t`` goes from state ``frm[t]`` at the tail of connection ``edge[t]`` to
+    state ``to[t]`` at its head, turning out of ``frm[t]`` by half-turn row ``out_row[t]``
+    and into ``to[t]`` by row ``in_row[t]`` (the time-reversed turn out of ``to[t]``'s
+    flip onto the reversed connection), at true cost ``cost[t]``. Only the feasible
+    transitions are kept, sorted by ``to`` (the search runs backwards, from heads to
+    tails); ``search`` is the :class:`StateGraph` of them reversed.
+    """
+
+    pts: np.ndarray
+    scale: np.ndarray
+    states: States
+    connections: Connections
+    frm: np.ndarray
+    to: np.ndarray
+    out_row: np.ndarray
+    in_row: np.ndarray
+    edge: np.ndarray
+    cost: np.ndarray
+    ptr: np.ndarray
+    examined: int
+
+    @property
+    def search(self) -> StateGraph:
+        return StateGraph(Adjacency(self.ptr, self.frm, self.cost))
+
+
 def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
     """The modified Dijkstra algorithm of §4.4, searching from the goal back to the start.
 
@@ -531,23 +598,44 @@ def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
     and its predecessors are successors towards the goal). The cost of a connection is
     the true length of the smooth route along it.
 
+    The work is in three phases: :func:`build_state_graph` (the states, every connection's
+    turns and their feasibility), :func:`search_states` (the label-setting) and
+    :func:`route_of` (the chain of states back to a route).
+
     Raises :class:`NoPath` naming the turning limit when no feasible route exists.
     """
-    if field_.dim != 2:
-        raise InvalidField(f"{field_.source}: turning limits are planned in 2D fields only")
+    tg = build_state_graph(graph, field_, shape)
+    back, smooth = search_states(tg, field_, shape)
+    return route_of(tg, graph, back, smooth, shape)
+
+
+def build_state_graph(graph: Any, field_: Any, shape: TurnShape) -> TurningGraph:
+    """Phase 1 of :func:`turning_dijkstra`: the state graph of §4.4, in the normalized
+    plane (the turning shape the unit circle): the states (:func:`corner_states`), every
+    connection's half turns and whether they fit (:func:`connection_turns`, step 4 and
+    step 7 (ii)), and the transitions between states with their feasibility and cost
+    (:func:`transitions`, step 7 (i) and (iii)). None of it depends on the labels, so all
+    of it is computed before the search, vectorized."""
     scale = shape.scale
     pts = np.asarray(graph.points, dtype=float) / scale           # normalized plane
-    n_nodes = pts.shape[0]
-    start, goal = int(graph.start), int(graph.goal)
     extent = float(max(1.0, np.abs(pts).max()))
     tol = 1e-9 * extent
     bounds = None if field_.bounds is None else field_.bounds / scale
     mins, maxs = field_.mins / scale, field_.maxs / scale
-    bmins, bmaxs = bounds_as_boxes(bounds, reach=4.0 + extent)
+    bmins, bmaxs = bounds_as_boxes(bounds, 4.0 + extent, 2)
+    # outside the bounds counts as an obstacle for finding the convex corners
+    states = corner_states(pts, np.concatenate([mins, bmins]), np.concatenate([maxs, bmaxs]),
+                           int(graph.start), int(graph.goal))
+    conns = connection_turns(graph, pts, scale, states, mins, maxs, bounds, tol)
+    return transitions(pts, scale, states, conns, tol)
 
-    # states: (node, inward bisector u, heading h); start and goal get one free state
-    # (outside the bounds counts as an obstacle for finding the convex corners)
-    corners = convex_corners(pts, np.concatenate([mins, bmins]), np.concatenate([maxs, bmaxs]))
+
+def corner_states(pts: np.ndarray, mins: np.ndarray, maxs: np.ndarray, start: int,
+                  goal: int) -> States:
+    """The :class:`States` of §4.4: two per convex corner (:func:`convex_corners`), one
+    for the start and one for the goal."""
+    n_nodes = pts.shape[0]
+    corners = convex_corners(pts, mins, maxs)
     corners[[start, goal]] = False
     node_idx, quad_idx = np.nonzero(corners)
     u = QUADRANTS[quad_idx] * math.sqrt(0.5)
@@ -558,20 +646,26 @@ def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
                            np.full((2, 2), np.nan)])
     order = np.argsort(st_node, kind="stable")
     st_node, st_u, st_h = st_node[order], st_u[order], st_h[order]
-    n_states = st_node.size
     free = np.isnan(st_u[:, 0])
-    # flip[k]: the same node and corner with the opposite heading (time reversal)
     # (the two headings of a corner were emitted together, and the stable sort keeps them
     # adjacent among the corner states; start and goal have no corner states)
-    flip = np.arange(n_states)
+    flip = np.arange(st_node.size)
     pair = np.nonzero(~free)[0]
     flip[pair[0::2]], flip[pair[1::2]] = pair[1::2], pair[0::2]
     ns = np.bincount(st_node, minlength=n_nodes)
-    st_off = np.concatenate([[0], np.cumsum(ns)[:-1]])
-    start_state = int(np.nonzero((st_node == start) & free)[0][0])
-    goal_state = int(np.nonzero((st_node == goal) & free)[0][0])
+    return States(node=st_node, u=st_u, h=st_h, free=free, flip=flip, count=ns,
+                  offset=np.concatenate([[0], np.cumsum(ns)[:-1]]),
+                  start=int(np.nonzero((st_node == start) & free)[0][0]),
+                  goal=int(np.nonzero((st_node == goal) & free)[0][0]))
 
-    # directed connections and one half-turn row per (state at the tail, connection)
+
+def connection_turns(graph: Any, pts: np.ndarray, scale: np.ndarray, states: States,
+                     mins: np.ndarray, maxs: np.ndarray, bounds: np.ndarray | None,
+                     tol: float) -> Connections:
+    """The :class:`Connections` of the graph: for every state at the tail of every
+    directed connection, the corner and comeback circles of the turn onto it
+    (:func:`half_turns`, §4.4 step 4) and whether its arcs stay clear (step 7 (ii),
+    :func:`arcs_enter_boxes` and :func:`arcs_leave_bounds`, exact)."""
     edges = np.asarray(graph.edges, dtype=np.int64).reshape(-1, 2)
     n_edges = edges.shape[0]
     tail = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -581,19 +675,18 @@ def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
     unit_len = np.hypot(vec[:, 0], vec[:, 1])
     dirs = vec / np.where(unit_len > 0, unit_len, 1.0)[:, None]
     per_unit = np.hypot(dirs[:, 0] * scale[0], dirs[:, 1] * scale[1])  # true length / unit
-    rows_per = ns[tail]
+    rows_per = states.count[tail]
     row_start = np.concatenate([[0], np.cumsum(rows_per)[:-1]])
     n_rows = int(rows_per.sum())
     row_edge = np.repeat(np.arange(2 * n_edges), rows_per)
-    row_state = st_off[tail[row_edge]] + (np.arange(n_rows) - row_start[row_edge])
-    turning = ~free[row_state]
+    row_state = states.offset[tail[row_edge]] + (np.arange(n_rows) - row_start[row_edge])
 
     row_ok = np.ones(n_rows, dtype=bool)
     row_s = np.zeros(n_rows)
     row_len = np.zeros(n_rows)
-    ht_rows = np.nonzero(turning)[0]
-    ht = half_turns(pts[tail[row_edge[ht_rows]]], st_u[row_state[ht_rows]],
-                    st_h[row_state[ht_rows]], dirs[row_edge[ht_rows]])
+    ht_rows = np.nonzero(~states.free[row_state])[0]
+    ht = half_turns(pts[tail[row_edge[ht_rows]]], states.u[row_state[ht_rows]],
+                    states.h[row_state[ht_rows]], dirs[row_edge[ht_rows]])
     ok = ht.valid & (ht.s <= unit_len[row_edge[ht_rows]] + tol)
     centers, a0, sweeps, senses = ht.arcs()
     check = np.concatenate([ok, ok])
@@ -608,20 +701,31 @@ def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
     row_ok[ht_rows] = ok
     row_s[ht_rows] = ht.s
     row_len[ht_rows] = lengths[:ht_rows.size] + lengths[ht_rows.size:]
-
-    # transitions (state j at the tail) -> (state i at the head) along connection e
     rev = np.concatenate([np.arange(n_edges, 2 * n_edges), np.arange(n_edges)])
+    return Connections(tail=tail, head=head, rev=rev, true_len=true_len, unit_len=unit_len,
+                       per_unit=per_unit, row_start=row_start, row_edge=row_edge,
+                       turn_rows=ht_rows, turns=ht, ok=row_ok, s=row_s, arc_length=row_len)
+
+
+def transitions(pts: np.ndarray, scale: np.ndarray, states: States, conns: Connections,
+                tol: float) -> TurningGraph:
+    """The :class:`TurningGraph`: every transition (state ``j`` at the tail) -> (state
+    ``i`` at the head) along a connection, kept when feasible (§4.4 step 7: both half
+    turns fit, (ii), and ``j``'s comeback point and ``i``'s leave point do not overlap on
+    the connection, (i) and (iii)), with the true length of the smooth route along it as
+    its cost (straight piece plus both half turns' arcs)."""
+    ns, st_off, tail, head = states.count, states.offset, conns.tail, conns.head
     tr_from, tr_to, tr_out, tr_in, tr_edge = [], [], [], [], []
     for kj in range(int(ns.max(initial=0))):
         for ki in range(int(ns.max(initial=0))):
             e = np.nonzero((ns[tail] > kj) & (ns[head] > ki))[0]
             sj = st_off[tail[e]] + kj
             si = st_off[head[e]] + ki
-            keep = (sj != goal_state) & (si != start_state)
+            keep = (sj != states.goal) & (si != states.start)
             e, sj, si = e[keep], sj[keep], si[keep]
-            out_row = row_start[e] + kj
-            fi = flip[si]
-            in_row = row_start[rev[e]] + (fi - st_off[head[e]])
+            out_row = conns.row_start[e] + kj
+            fi = states.flip[si]
+            in_row = conns.row_start[conns.rev[e]] + (fi - st_off[head[e]])
             tr_from.append(sj)
             tr_to.append(si)
             tr_out.append(out_row)
@@ -630,54 +734,69 @@ def turning_dijkstra(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute:
     tr_from, tr_to, tr_out, tr_in, tr_edge = (np.concatenate(v) if v else np.zeros(0, int)
                                               for v in (tr_from, tr_to, tr_out, tr_in,
                                                         tr_edge))
+    row_ok, row_s = conns.ok, conns.s
     feasible = (row_ok[tr_out] & row_ok[tr_in]
-                & (row_s[tr_out] + row_s[tr_in] <= unit_len[tr_edge] + tol))
-    cost = (row_len[tr_out] + row_len[tr_in] + true_len[tr_edge]
-            - (row_s[tr_out] + row_s[tr_in]) * per_unit[tr_edge])
+                & (row_s[tr_out] + row_s[tr_in] <= conns.unit_len[tr_edge] + tol))
+    cost = (conns.arc_length[tr_out] + conns.arc_length[tr_in] + conns.true_len[tr_edge]
+            - (row_s[tr_out] + row_s[tr_in]) * conns.per_unit[tr_edge])
     n_transitions = int(tr_from.size)
     f = np.nonzero(feasible)[0]
-    tr_from, tr_to, tr_out, tr_in, tr_edge, cost = (v[f] for v in (tr_from, tr_to, tr_out,
-                                                                   tr_in, tr_edge, cost))
     # in-transitions of each state (the search runs backwards, from heads to tails)
-    by_head = np.argsort(tr_to, kind="stable")
+    by_head = f[np.argsort(tr_to[f], kind="stable")]
     tr_from, tr_to, tr_out, tr_in, tr_edge, cost = (
         v[by_head] for v in (tr_from, tr_to, tr_out, tr_in, tr_edge, cost))
-    ptr = np.searchsorted(tr_to, np.arange(n_states + 1))
+    ptr = np.searchsorted(tr_to, np.arange(states.node.size + 1))
+    return TurningGraph(pts=pts, scale=scale, states=states, connections=conns, frm=tr_from,
+                        to=tr_to, out_row=tr_out, in_row=tr_in, edge=tr_edge, cost=cost,
+                        ptr=ptr, examined=n_transitions)
 
-    # steps 1-8: Dijkstra's label-setting (search.py) from the goal state over the
-    # connections reversed: the labels are costs-to-go, the predecessors of the reversed
-    # search are the successors towards the goal
+
+def search_states(tg: TurningGraph, field_: Any, shape: TurnShape) -> tuple[list[int], float]:
+    """Phase 2 of :func:`turning_dijkstra`: §4.4 steps 1-8, Dijkstra's label-setting
+    (:func:`~shovel.planning.coarse.search.dijkstra`) from the goal state over the
+    feasible transitions reversed. The labels are costs-to-go and the predecessors of the
+    reversed search are the successors towards the goal: returns the states from the
+    start back to the goal and the smooth route's length. Raises :class:`NoPath` naming
+    the turning limit."""
     try:
-        back, smooth = dijkstra(StateGraph(Adjacency(ptr, tr_from, cost)), goal_state,
-                                start_state)
+        back, smooth = dijkstra(tg.search, tg.states.goal, tg.states.start)
     except NoPath:
         raise NoPath(f"{field_.source}: no route can be followed with the "
                      f"{shape.describe()}: on every route some corner cannot be turned "
                      f"with it (its turning circles would enter an obstacle or leave the "
                      f"bounds, or two turns would overlap on a connection); a smaller "
                      f"turning limit may pass") from None
+    return back, smooth
 
-    # the connection between consecutive states (one per pair: one edge per node pair)
+
+def route_of(tg: TurningGraph, graph: Any, back: list[int], smooth: float,
+             shape: TurnShape) -> TurningRoute:
+    """Phase 3 of :func:`turning_dijkstra`: the route of §4.4 step 8 from the chain of
+    states the search found — the transitions between consecutive states (one per pair:
+    one edge per node pair), the nodes they visit and the smooth route along them
+    (DESIGN.md segments, :func:`_segments`)."""
     route_states = back[::-1]
     chain = []
     for a, b in zip(route_states[:-1], route_states[1:], strict=True):
-        row = ptr[b] + int(np.nonzero(tr_from[ptr[b]:ptr[b + 1]] == a)[0][0])
+        row = tg.ptr[b] + int(np.nonzero(tg.frm[tg.ptr[b]:tg.ptr[b + 1]] == a)[0][0])
         chain.append(row)
-    nodes = [start] + [int(head[tr_edge[t]]) for t in chain]
+    conns = tg.connections
+    nodes = [int(graph.start)] + [int(conns.head[tg.edge[t]]) for t in chain]
     waypoints = np.asarray(graph.points, dtype=float)[nodes]
-    segments = _segments(chain, tr_out, tr_in, tr_edge, row_edge, ht_rows, ht, tail, head,
-                         pts, scale, shape)
+    segments = _segments(chain, tg, shape)
     return TurningRoute(
         nodes=nodes, waypoints=waypoints,
         length=float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))),
-        segments=segments, smooth_length=smooth, shape=shape, states=n_states,
-        transitions=n_transitions, feasible=int(f.size))
+        segments=segments, smooth_length=smooth, shape=shape, states=tg.states.node.size,
+        transitions=tg.examined, feasible=int(tg.frm.size))
 
 
-def _segments(chain, tr_out, tr_in, tr_edge, row_edge, ht_rows, ht, tail, head, pts, scale,
-              shape) -> list[dict]:
+def _segments(chain: list[int], tg: TurningGraph, shape: TurnShape) -> list[dict]:
     """The smooth route of a chain of transitions as DESIGN.md segment objects."""
-    where = np.full(row_edge.size, -1, dtype=np.int64)
+    conns, pts, scale = tg.connections, tg.pts, tg.scale
+    tr_out, tr_in, tr_edge, tail, head = tg.out_row, tg.in_row, tg.edge, conns.tail, conns.head
+    ht_rows, ht = conns.turn_rows, conns.turns
+    where = np.full(conns.row_edge.size, -1, dtype=np.int64)
     where[ht_rows] = np.arange(ht_rows.size)
     pieces: list[tuple] = []   # ("line", P, Q) | ("arc", C, P, Q, sense, a0, sweep), unit plane
 
@@ -754,16 +873,20 @@ def _arc_params(seg: dict) -> tuple[np.ndarray, np.ndarray, float, float, float]
 
 
 def segment_lengths(segments: list[dict]) -> np.ndarray:
-    """True lengths of route segments (lines, circular arcs, elliptic arcs)."""
+    """True lengths of route segments (lines, circular arcs, elliptic arcs), 2D or 3D."""
     out = np.zeros(len(segments))
     for k, seg in enumerate(segments):
         if seg["type"] == "line":
             out[k] = math.dist(seg["from"], seg["to"])
         else:
-            _, ab, a0, sweep, sense = _arc_params(seg)
-            out[k] = float(arc_lengths(ab, np.array([a0]), np.array([sweep]),
-                                       np.array([sense]))[0])
+            out[k] = space_of(len(seg["from"])).arc_length(seg)
     return out
+
+
+def arc_segment_length(seg: dict) -> float:
+    """True length of a plane arc or ellipse_arc segment."""
+    _, ab, a0, sweep, sense = _arc_params(seg)
+    return float(arc_lengths(ab, np.array([a0]), np.array([sweep]), np.array([sense]))[0])
 
 
 def _points_along(seg: dict, dist: np.ndarray) -> np.ndarray:
@@ -774,7 +897,7 @@ def _points_along(seg: dict, dist: np.ndarray) -> np.ndarray:
         t = dist / n if n > 0 else np.zeros_like(dist)
         return p + t[:, None] * (q - p)
     c, ab, a0, sweep, sense = _arc_params(seg)
-    total = float(arc_lengths(ab, np.array([a0]), np.array([sweep]), np.array([sense]))[0])
+    total = arc_segment_length(seg)
     t = dist / total * sweep if total > 0 else np.zeros_like(dist)
     if ab[0] != ab[1]:
         # invert the elliptic arc length by Newton's method (speed between min and max ab)
@@ -787,23 +910,37 @@ def _points_along(seg: dict, dist: np.ndarray) -> np.ndarray:
     return c + np.stack([ab[0] * np.cos(phi), ab[1] * np.sin(phi)], axis=1)
 
 
-def sample_route(segments: list[dict], spacing: float) -> np.ndarray:
+def sample_route(segments: list[dict], spacing: float, dim: int | None = None) -> np.ndarray:
     """The smooth route sampled every ``spacing`` of arc length, start and end included.
 
-    Points are at distances ``0, ds, 2 ds, ...`` along the whole route (true lengths,
-    elliptic arcs inverted numerically), plus the route's last point. Returns ``(K, 2)``.
+    ``(K, dim)``; ``dim`` is the segments' (2 when there are none and it is not given).
+    In the plane the points are at distances ``0, ds, 2 ds, ...`` along the whole route
+    (true lengths, elliptic arcs inverted numerically), plus the route's last point
+    (:func:`sample_plane_route`); in space the arcs are measured on a fine polyline
+    (:func:`~shovel.planning.coarse.turning3d.sample_route_3d`).
     """
     spacing = float(spacing)
     if not math.isfinite(spacing) or spacing <= 0:
         raise InvalidConfig(f"sample spacing must be a finite number > 0, got {spacing!r}")
+    if dim is None:
+        dim = len(segments[0]["from"]) if segments else 2
     if not segments:
-        return np.zeros((0, 2))
-    lengths = segment_lengths(segments)
-    total = float(lengths.sum())
+        return np.zeros((0, dim))
+    return space_of(dim).sampler(segments, spacing)
+
+
+def sample_distances(total: float, spacing: float) -> np.ndarray:
+    """``0, ds, 2 ds, ...`` below ``total``: where a route of that length is sampled."""
     if total / spacing > 10_000_000:
         raise InvalidConfig(f"sample spacing {spacing:g} gives more than 10 million points "
                             f"on a route of length {total:g}")
-    at = np.arange(0.0, total, spacing)
+    return np.arange(0.0, total, spacing)
+
+
+def sample_plane_route(segments: list[dict], spacing: float) -> np.ndarray:
+    """:func:`sample_route` in the plane (``segments`` not empty, ``spacing`` checked)."""
+    lengths = segment_lengths(segments)
+    at = sample_distances(float(lengths.sum()), spacing)
     ends = np.cumsum(lengths)
     which = np.minimum(np.searchsorted(ends, at, side="right"), len(segments) - 1)
     starts = ends - lengths
@@ -817,26 +954,30 @@ def sample_route(segments: list[dict], spacing: float) -> np.ndarray:
 
 def route_enters_obstacles(segments: list[dict], field_: Any) -> np.ndarray:
     """For each segment of a smooth route, whether it enters an obstacle's interior or
-    leaves the bounds — exact: arcs by :func:`arcs_enter_boxes` and
-    :func:`arcs_leave_bounds` (elliptic arcs in the plane scaled to make them circles),
-    lines by the visibility graph's segment test."""
+    leaves the bounds — exact: lines by the visibility graph's segment test, arcs by the
+    exact arc-versus-box tests of their dimension (in the plane :func:`arc_segments_enter`,
+    in space :func:`~shovel.planning.coarse.turning3d.arc_segments_enter_3d`)."""
     from shovel.planning.coarse.visibility import segments_clear
 
     out = np.zeros(len(segments), dtype=bool)
-    tol = 1e-9 * field_.scale()
     lines = [k for k, s in enumerate(segments) if s["type"] == "line"]
     if lines:
         p = np.array([segments[k]["from"] for k in lines], dtype=float)
         q = np.array([segments[k]["to"] for k in lines], dtype=float)
         out[lines] = ~segments_clear(p, q, field_)
-        if field_.bounds is not None:
-            lo, hi = field_.bounds
-            bad = np.any((p < lo - tol) | (p > hi + tol) | (q < lo - tol) | (q > hi + tol),
-                         axis=1)
-            out[lines] |= bad
-    for k, seg in enumerate(segments):
-        if seg["type"] == "line":
-            continue
+    arcs = [k for k, s in enumerate(segments) if s["type"] != "line"]
+    if arcs:
+        out[arcs] = space_of(field_.dim).arcs_enter([segments[k] for k in arcs], field_)
+    return out
+
+
+def arc_segments_enter(arcs: list[dict], field_: Any) -> np.ndarray:
+    """Whether each plane arc segment enters an obstacle or leaves the bounds:
+    :func:`arcs_enter_boxes` and :func:`arcs_leave_bounds` in the plane scaled to make
+    an elliptic arc a circle."""
+    tol = 1e-9 * field_.scale()
+    out = np.zeros(len(arcs), dtype=bool)
+    for k, seg in enumerate(arcs):
         c, ab, a0, sweep, sense = _arc_params(seg)
         t = tol / float(ab.min())
         out[k] = bool(arcs_enter_boxes(c / ab, 1.0, a0, sweep, sense, field_.mins / ab,

@@ -44,7 +44,6 @@ heuristic (a route the search does not find may exist).
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,37 +51,14 @@ from typing import Any
 import numpy as np
 
 from shovel.config.errors import InvalidConfig, NoPath
+from shovel.planning.coarse.boxes import bounds_as_boxes, solid_boxes
+from shovel.planning.coarse.search import Labels, label_setting
+from shovel.planning.coarse.turning import TurnShape, sample_distances
 
 SQRT3 = math.sqrt(3.0)
 TWO_PI = 2.0 * math.pi
 #: A bend smaller than this (radians) is passed straight on: no turn.
 STRAIGHT = 1e-9
-
-
-@dataclass(frozen=True)
-class TurnShape3D:
-    """The turning limit in space: a sphere of radius ``r`` or an axis-aligned ellipsoid.
-
-    ``semi_axes`` are ``(s1, s2, s3)`` in field units; a sphere has them all equal.
-    """
-
-    semi_axes: tuple[float, float, float]
-    kind: str = "circle"
-
-    @property
-    def scale(self) -> np.ndarray:
-        return np.asarray(self.semi_axes, dtype=float)
-
-    def describe(self) -> str:
-        if self.kind == "circle":
-            return f"turning radius {self.semi_axes[0]:g}"
-        return "turning ellipsoid with semi-axes " + " x ".join(f"{v:g}"
-                                                                for v in self.semi_axes)
-
-    def to_json(self) -> dict:
-        if self.kind == "circle":
-            return {"turn": "circle", "radius": float(self.semi_axes[0])}
-        return {"turn": "ellipse", "semi_axes": [float(v) for v in self.semi_axes]}
 
 
 def _positive(values: Any, names: tuple[str, ...]) -> list[float]:
@@ -98,23 +74,12 @@ def _positive(values: Any, names: tuple[str, ...]) -> list[float]:
     return out
 
 
-def turn_shape_3d(radius: float = 0.0, turn: str = "circle",
-                  axis_limits: Any = None) -> TurnShape3D | None:
-    """The :class:`TurnShape3D` a request asks for, or ``None`` for straight lines.
-
-    ``turn="circle"`` uses ``radius`` (0: no turning limit); ``turn="ellipse"`` uses
+def ellipsoid_semi_axes(radius: float, axis_limits: Any) -> tuple[float, float, float]:
+    """The turning ellipsoid's semi-axes (for
+    :func:`~shovel.planning.coarse.turning.turn_shape` in a 3D field): from
     ``axis_limits`` = ``(v1, a1, v2, a2, v3, a3)`` (maximum velocity and acceleration of
-    the three axes, field units), whose stopping distances ``v² / (2 a)`` are the
-    semi-axes, or the semi-axes ``(s1, s2, s3)`` directly. As in 2D, a circle ignores
-    them.
-    """
-    if turn not in ("circle", "ellipse"):
-        raise InvalidConfig(f"turn must be 'circle' or 'ellipse', got {turn!r}")
-    if turn == "circle":   # the axis limits (if any) are the ellipsoid's: unused here
-        r = float(radius)
-        if not math.isfinite(r) or r < 0:
-            raise InvalidConfig(f"turning radius must be a finite number >= 0, got {radius!r}")
-        return TurnShape3D((r, r, r), "circle") if r > 0 else None
+    the three axes, field units), whose stopping distances ``v² / (2 a)`` they are, or the
+    semi-axes ``(s1, s2, s3)`` directly. A radius is refused (the size is the limits')."""
     if radius:
         raise InvalidConfig("turn 'ellipse' takes its size from the axis limits, not a radius")
     if axis_limits is None:
@@ -123,25 +88,11 @@ def turn_shape_3d(radius: float = 0.0, turn: str = "circle",
     lim = list(axis_limits)
     if len(lim) == 6:
         v = _positive(lim, ("V1", "A1", "V2", "A2", "V3", "A3"))
-        semi = tuple(v[2 * k] ** 2 / (2.0 * v[2 * k + 1]) for k in range(3))
-    elif len(lim) == 3:
-        semi = tuple(_positive(lim, ("S1", "S2", "S3")))
-    else:
-        raise InvalidConfig(f"axis limits in a 3D field are V1 A1 V2 A2 V3 A3 (six numbers) "
-                            f"or three semi-axes, got {len(lim)} numbers")
-    return TurnShape3D(semi, "ellipse")  # type: ignore[arg-type]
-
-
-def space_axis_limits(cfg: Any) -> tuple[float, ...]:
-    """``(v1, a1, v2, a2, v3, a3)`` of a rig configuration's three plane axes
-    (``config/rig3d.toml``)."""
-    if len(cfg.plane) < 3:
-        raise InvalidConfig(f"{cfg.path}: a 3D field needs a rig with three plane axes "
-                            f"(e.g. config/rig3d.toml), this one has {len(cfg.plane)}")
-    out: list[float] = []
-    for name in cfg.plane[:3]:
-        out += [cfg.axes[name].max_velocity, cfg.axes[name].max_acceleration]
-    return tuple(out)
+        return tuple(v[2 * k] ** 2 / (2.0 * v[2 * k + 1]) for k in range(3))  # type: ignore
+    if len(lim) == 3:
+        return tuple(_positive(lim, ("S1", "S2", "S3")))  # type: ignore[return-value]
+    raise InvalidConfig(f"axis limits in a 3D field are V1 A1 V2 A2 V3 A3 (six numbers) "
+                        f"or three semi-axes, got {len(lim)} numbers")
 
 
 # ---------------------------------------------------------------------------------------
@@ -227,27 +178,6 @@ def _pairs_enter_3d(arcs: Arcs, reach: np.ndarray, lo: np.ndarray, hi: np.ndarra
     with np.errstate(invalid="ignore"):
         inside = np.all((pts > lo[None] + tol) & (pts < hi[None] - tol), axis=2)
     return inside.any(axis=0)
-
-
-def bounds_as_boxes_3d(bounds: np.ndarray | None,
-                       reach: float) -> tuple[np.ndarray, np.ndarray]:
-    """Six slabs covering the outside of ``bounds`` out to ``reach`` beyond them, so that
-    "stays within the closed bounds" becomes "enters none of these boxes"."""
-    if bounds is None:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
-    outer_lo, outer_hi = lo - reach, hi + reach
-    mins, maxs = [], []
-    for k in range(3):
-        a, b = outer_lo.copy(), outer_hi.copy()
-        b[k] = lo[k]
-        mins.append(a)
-        maxs.append(b)
-        a, b = outer_lo.copy(), outer_hi.copy()
-        a[k] = hi[k]
-        mins.append(a)
-        maxs.append(b)
-    return np.array(mins), np.array(maxs)
 
 
 def ellipse_arc_lengths(scale: np.ndarray, arcs: Arcs) -> np.ndarray:
@@ -347,13 +277,13 @@ class TurningRoute3D:
     length: float
     segments: list[dict]
     smooth_length: float
-    shape: TurnShape3D
+    shape: TurnShape
     connections: int = 0            # connections examined
     feasible: int = 0               # of them accepted
     cost_to_go: np.ndarray | None = field(default=None, repr=False)
 
 
-def turning_dijkstra_3d(graph: Any, field_: Any, shape: TurnShape3D) -> TurningRoute3D:
+def turning_dijkstra_3d(graph: Any, field_: Any, shape: TurnShape) -> TurningRoute3D:
     """The modified Dijkstra algorithm of §4.4 in 3D, from the goal back to the start.
 
     ``graph`` is the 3D visibility graph of ``field_`` (already grown by any margin);
@@ -362,71 +292,93 @@ def turning_dijkstra_3d(graph: Any, field_: Any, shape: TurnShape3D) -> TurningR
     fixed with its successor; (4, 7) for each unfixed neighbour the turn at the current
     node is placed in the plane of the two legs (:func:`place_turns`) and the connection
     accepted only if feasible ((i)-(iii), module docstring) and shorter; (6, 8) until the
-    start is fixed. The loop is over search steps; each step's connections are tested
-    together, vectorized. Raises :class:`NoPath` naming the turning limit.
+    start is fixed. The loop is :func:`~shovel.planning.coarse.search.label_setting`,
+    relaxing by :func:`_turn_offers`; each step's connections are tested together,
+    vectorized. Raises :class:`NoPath` naming the turning limit.
     """
-    from shovel.planning.coarse.visibility3d import solid
-
     scale = shape.scale
     pts = np.asarray(graph.points, dtype=float) / scale
-    n_nodes = pts.shape[0]
     start, goal = int(graph.start), int(graph.goal)
     extent = float(max(1.0, np.abs(pts).max()))
-    tol = 1e-9 * extent
-    lo, hi = solid(field_)
-    bmins, bmaxs = bounds_as_boxes_3d(None if field_.bounds is None
-                                      else field_.bounds / scale, reach=4.0 + extent)
-    mins = np.concatenate([lo / scale, bmins])
-    maxs = np.concatenate([hi / scale, bmaxs])
-    adj = graph.neighbours()
+    lo, hi = solid_boxes(field_.mins, field_.maxs)
+    bmins, bmaxs = bounds_as_boxes(None if field_.bounds is None else field_.bounds / scale,
+                                   4.0 + extent, 3)
+    offers = _TurnOffers(pts=pts, scale=scale, goal=goal, tol=1e-9 * extent,
+                         mins=np.concatenate([lo / scale, bmins]),
+                         maxs=np.concatenate([hi / scale, bmaxs]), adj=graph.neighbours())
+    labels = label_setting(pts.shape[0], goal, start, offers)
+    if not labels.fixed[start]:
+        raise NoPath(f"{field_.source}: no route can be followed with the "
+                     f"{shape.describe()}: every connected route needs a tighter turn than "
+                     f"it allows, or its turns would enter an obstacle or overlap (a "
+                     f"smaller turning limit, or a finer --edge-spacing, may pass)")
+    chain = [start]
+    while chain[-1] != goal:
+        chain.append(int(labels.pred[chain[-1]]))
+    segments = _segments(chain, pts, scale, shape, offers.turn_of)
+    waypoints = np.asarray(graph.points, dtype=float)[chain]
+    return TurningRoute3D(
+        nodes=chain, waypoints=waypoints,
+        length=float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))),
+        segments=segments, smooth_length=float(labels.dist[start]), shape=shape,
+        connections=offers.examined, feasible=offers.accepted, cost_to_go=labels.dist)
 
-    label = np.full(n_nodes, np.inf)
-    succ = np.full(n_nodes, -1, dtype=np.int64)
-    ahead = np.zeros(n_nodes)        # straight room after the node (scaled) before an arc
-    fixed = np.zeros(n_nodes, dtype=bool)
-    turn_of: dict[int, tuple[np.ndarray, ...]] = {}   # node -> its turn's arcs and points
-    label[goal] = 0.0
-    heap = [(0.0, goal)]
-    examined = accepted = 0
-    while heap:
-        lab, i = heapq.heappop(heap)
-        if fixed[i]:
-            continue
-        fixed[i] = True
-        if i == start:
-            break
-        nbr, _ = adj.of(i)
-        js = nbr[~fixed[nbr]]
-        if not js.size:
-            continue
-        examined += js.size
+
+@dataclass
+class _TurnOffers:
+    """The relaxation of the 3D modified Dijkstra (§4.4 steps 4 and 7), for
+    :func:`~shovel.planning.coarse.search.label_setting`: the labels a fixed node ``i``
+    offers its unfixed neighbours ``j`` through the turn at ``i`` (legs ``j → i`` and
+    ``i → succ(i)``, the search's predecessor of ``i``), infinite where the turn is not
+    feasible. Accepted offers record the straight room left after ``j``'s turn and the
+    turn's arcs (``turn_of[(j, i)]``, None where ``i`` is passed straight or is the goal).
+    """
+
+    pts: np.ndarray
+    scale: np.ndarray
+    goal: int
+    tol: float
+    mins: np.ndarray
+    maxs: np.ndarray
+    adj: Any
+    turn_of: dict = field(default_factory=dict)
+    examined: int = 0       # connections examined
+    accepted: int = 0       # of them feasible
+
+    def __post_init__(self) -> None:
+        # straight room after each node (scaled) before an arc
+        self.ahead = np.zeros(self.pts.shape[0])
+
+    def __call__(self, i: int, lab: float, labels: Labels) -> tuple[Any, ...]:
+        pts, scale, tol, ahead = self.pts, self.scale, self.tol, self.ahead
+        nbr, _ = self.adj.of(i)
+        js = nbr[~labels.fixed[nbr]]
+        self.examined += js.size
         vec = pts[i] - pts[js]
         dist = np.linalg.norm(vec, axis=1)
         ok = dist > 0
         js, vec, dist = js[ok], vec[ok], dist[ok]
         d_in = vec / dist[:, None]
         true_len = np.linalg.norm(vec * scale, axis=1)
-        if i == goal:
-            cand = lab + true_len
+        feasible = np.ones(js.size, dtype=bool)
+        cand = lab + true_len
+        if i == self.goal:
             room = dist
-            arcs_of = None
-            feasible = np.ones(js.size, dtype=bool)
+            turns = t = None
         else:
-            k = int(succ[i])
+            k = int(labels.pred[i])
             out = pts[k] - pts[i]
             d_out = out / np.linalg.norm(out)
             turns = place_turns(pts[i], d_in, d_out)
             t = np.nonzero(~turns.straight)[0]
-            feasible = np.ones(js.size, dtype=bool)
-            cand = lab + true_len
             room = dist + ahead[i]
             if t.size:
                 # (i) leave point between j and i; (iii) comeback before the next turn
                 fits = (dist[t] >= SQRT3 - tol) & (ahead[i] >= SQRT3 - tol)
                 # (ii) every arc of a turn lies within 3 (scaled) of the node
-                gap = np.maximum(np.maximum(mins - pts[i], pts[i] - maxs), 0.0)
+                gap = np.maximum(np.maximum(self.mins - pts[i], pts[i] - self.maxs), 0.0)
                 near = np.einsum("ij,ij->i", gap, gap) <= (3.0 + tol) ** 2
-                enter = arcs_enter_boxes_3d(turns.arcs, mins[near], maxs[near],
+                enter = arcs_enter_boxes_3d(turns.arcs, self.mins[near], self.maxs[near],
                                             tol).reshape(-1, 3)
                 feasible[t] = fits & ~enter.any(axis=1)
                 arc_len = ellipse_arc_lengths(scale, turns.arcs).reshape(-1, 3).sum(axis=1)
@@ -434,45 +386,25 @@ def turning_dijkstra_3d(graph: Any, field_: Any, shape: TurnShape3D) -> TurningR
                                + np.linalg.norm(d_out * scale))
                 cand[t] = lab + true_len[t] - cut + arc_len
                 room[t] = dist[t] - SQRT3
-            arcs_of = (turns, t)
-        better = feasible & (cand < label[js])
-        b = np.nonzero(better)[0]
-        accepted += int(feasible.sum())
-        if not b.size:
-            continue
-        label[js[b]] = cand[b]
-        succ[js[b]] = i
-        ahead[js[b]] = room[b]
-        if arcs_of is not None:
-            turns, t = arcs_of
+        self.accepted += int(feasible.sum())
+
+        def accepted(better: np.ndarray) -> None:
+            b = np.nonzero(better)[0]
+            ahead[js[b]] = room[b]
+            if turns is None:
+                return
             where = np.full(js.size, -1)
             where[t] = np.arange(t.size)
             for jj in b.tolist():
                 r = int(where[jj])
-                turn_of[(int(js[jj]), i)] = None if r < 0 else (   # type: ignore[index]
+                self.turn_of[(int(js[jj]), i)] = None if r < 0 else (
                     turns.arcs.take(np.arange(3 * r, 3 * r + 3)), turns.leave[r],
                     turns.comeback[r])
-        for j, c in zip(js[b].tolist(), cand[b].tolist(), strict=True):
-            heapq.heappush(heap, (c, j))
 
-    if not np.isfinite(label[start]):
-        raise NoPath(f"{field_.source}: no route can be followed with the "
-                     f"{shape.describe()}: every connected route needs a tighter turn than "
-                     f"it allows, or its turns would enter an obstacle or overlap (a "
-                     f"smaller turning limit, or a finer --edge-spacing, may pass)")
-    chain = [start]
-    while chain[-1] != goal:
-        chain.append(int(succ[chain[-1]]))
-    segments = _segments(chain, pts, scale, shape, turn_of)
-    waypoints = np.asarray(graph.points, dtype=float)[chain]
-    return TurningRoute3D(
-        nodes=chain, waypoints=waypoints,
-        length=float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))),
-        segments=segments, smooth_length=float(label[start]), shape=shape,
-        connections=examined, feasible=accepted, cost_to_go=label)
+        return js, np.where(feasible, cand, np.inf), accepted
 
 
-def _segments(chain: list[int], pts: np.ndarray, scale: np.ndarray, shape: TurnShape3D,
+def _segments(chain: list[int], pts: np.ndarray, scale: np.ndarray, shape: TurnShape,
               turn_of: dict) -> list[dict]:
     """The smooth route along ``chain`` as DESIGN.md segment objects (true coordinates).
 
@@ -502,7 +434,7 @@ def _line(p: np.ndarray, q: np.ndarray, scale: np.ndarray) -> dict:
     return {"type": "line", "from": (p * scale).tolist(), "to": (q * scale).tolist()}
 
 
-def _arc(arc: Arcs, scale: np.ndarray, shape: TurnShape3D) -> dict:
+def _arc(arc: Arcs, scale: np.ndarray, shape: TurnShape) -> dict:
     start = arc.point(np.zeros(1))[0]
     end = arc.point(arc.sweep)[0]
     normal = np.cross(arc.u[0], arc.w[0]) * arc.sense[0]
@@ -517,7 +449,8 @@ def _arc(arc: Arcs, scale: np.ndarray, shape: TurnShape3D) -> dict:
 
 
 # ---------------------------------------------------------------------------------------
-# the smooth route: arcs back from JSON, lengths, samples, exact clearance
+# the smooth route (turning.segment_lengths, sample_route, route_enters_obstacles): arcs
+# back from JSON, their lengths, samples and exact clearance
 
 
 def arc_from_segment(seg: dict) -> tuple[Arcs, np.ndarray]:
@@ -533,16 +466,10 @@ def arc_from_segment(seg: dict) -> tuple[Arcs, np.ndarray]:
                 np.ones(1)), scale
 
 
-def segment_lengths_3d(segments: list[dict]) -> np.ndarray:
-    """True lengths of 3D route segments (lines, sphere and ellipsoid arcs)."""
-    out = np.zeros(len(segments))
-    for k, seg in enumerate(segments):
-        if seg["type"] == "line":
-            out[k] = math.dist(seg["from"], seg["to"])
-        else:
-            arc, scale = arc_from_segment(seg)
-            out[k] = float(ellipse_arc_lengths(scale, arc)[0])
-    return out
+def arc_segment_length_3d(seg: dict) -> float:
+    """True length of a 3D arc or ellipse_arc segment (:func:`ellipse_arc_lengths`)."""
+    arc, scale = arc_from_segment(seg)
+    return float(ellipse_arc_lengths(scale, arc)[0])
 
 
 def _dense(seg: dict, per_radian: int = 96) -> np.ndarray:
@@ -556,46 +483,30 @@ def _dense(seg: dict, per_radian: int = 96) -> np.ndarray:
 
 
 def sample_route_3d(segments: list[dict], spacing: float) -> np.ndarray:
-    """The smooth 3D route sampled every ``spacing`` of arc length (measured on a fine
-    polyline of each arc), its start and end included. Returns ``(K, 3)``."""
-    spacing = float(spacing)
-    if not math.isfinite(spacing) or spacing <= 0:
-        raise InvalidConfig(f"sample spacing must be a finite number > 0, got {spacing!r}")
-    if not segments:
-        return np.zeros((0, 3))
+    """:func:`~shovel.planning.coarse.turning.sample_route` in space: the smooth 3D route
+    sampled every ``spacing`` of arc length (measured on a fine polyline of each arc), its
+    start and end included. Returns ``(K, 3)``; ``segments`` not empty, ``spacing``
+    checked."""
     pts = np.concatenate([_dense(s) for s in segments])
     steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(steps)])
     total = float(cum[-1])
-    if total / spacing > 10_000_000:
-        raise InvalidConfig(f"sample spacing {spacing:g} gives more than 10 million points "
-                            f"on a route of length {total:g}")
-    at = np.append(np.arange(0.0, total, spacing), total)
+    at = np.append(sample_distances(total, spacing), total)
     return np.stack([np.interp(at, cum, pts[:, k]) for k in range(3)], axis=1)
 
 
-def route_enters_obstacles_3d(segments: list[dict], field_: Any) -> np.ndarray:
-    """For each segment of a smooth 3D route, whether it enters an obstacle's interior or
-    leaves the bounds — exact: arcs by :func:`arcs_enter_boxes_3d` in their scaled space,
-    lines by the 3D segment test."""
-    from shovel.planning.coarse.visibility3d import segments_clear_3d, solid
-
-    out = np.zeros(len(segments), dtype=bool)
+def arc_segments_enter_3d(arcs: list[dict], field_: Any) -> np.ndarray:
+    """Whether each 3D arc segment enters an obstacle's interior or leaves the bounds —
+    exact: :func:`arcs_enter_boxes_3d` in the arc's scaled space, the bounds as slabs."""
     tol = 1e-9 * field_.scale()
-    lines = [k for k, s in enumerate(segments) if s["type"] == "line"]
-    if lines:
-        p = np.array([segments[k]["from"] for k in lines], dtype=float)
-        q = np.array([segments[k]["to"] for k in lines], dtype=float)
-        out[lines] = ~segments_clear_3d(p, q, field_)
-    lo, hi = solid(field_)
-    for k, seg in enumerate(segments):
-        if seg["type"] == "line":
-            continue
+    lo, hi = solid_boxes(field_.mins, field_.maxs)
+    out = np.zeros(len(arcs), dtype=bool)
+    for k, seg in enumerate(arcs):
         arc, scale = arc_from_segment(seg)
         reach = 4.0 + (float(np.abs(field_.bounds / scale).max())
                        if field_.bounds is not None else 0.0)
-        bmins, bmaxs = bounds_as_boxes_3d(None if field_.bounds is None
-                                          else field_.bounds / scale, reach)
+        bmins, bmaxs = bounds_as_boxes(None if field_.bounds is None
+                                       else field_.bounds / scale, reach, 3)
         mins = np.concatenate([lo / scale, bmins])
         maxs = np.concatenate([hi / scale, bmaxs])
         out[k] = bool(arcs_enter_boxes_3d(arc, mins, maxs, tol / float(scale.min()))[0])

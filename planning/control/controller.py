@@ -287,10 +287,9 @@ class PlaneController:
         route = plan.waypoints
         if getattr(plan, "turning", None) is not None and plan.segments:
             from shovel.planning.coarse.turning import sample_route
-            from shovel.planning.coarse.turning3d import sample_route_3d
 
-            sampler = sample_route_3d if len(self.plane) == 3 else sample_route
-            route = sampler(plan.segments, float(np.min(self.step_distance)) * 2.0)
+            route = sample_route(plan.segments, float(np.min(self.step_distance)) * 2.0,
+                                 len(self.plane))
         self.set_route(route, getattr(plan, "field", None))
 
     def set_route(self, waypoints: Any, field: Any = None) -> None:

@@ -246,49 +246,8 @@ def simulate(field: Field, start: Any = None, goal: Any = None,
 
 def plot(result: SimResult, path: str) -> None:
     """Field (original boxes filled, grown outlines dashed), coarse route, references and
-    the trajectory, to a PNG."""
-    if result.field.dim == 3:  # a perspective view and the three projections
-        from shovel.planning.coarse.plot3d import plot_sim_3d
+    the trajectory, to a PNG (in a 3D field a perspective view and the three
+    projections)."""
+    from shovel.planning.coarse.space import space_of
 
-        plot_sim_3d(result, path)
-        return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
-
-    f = result.field
-    fig, ax = plt.subplots(figsize=(8, 6), dpi=120)
-    grown = getattr(result.plan, "field", None)
-    for lo, hi in zip(f.mins, f.maxs, strict=True):
-        ax.add_patch(Rectangle(lo, *(hi - lo), facecolor="0.55", edgecolor="0.3", lw=0.8))
-    if grown is not None and getattr(grown, "margin", 0.0):
-        for lo, hi in zip(grown.mins, grown.maxs, strict=True):
-            ax.add_patch(Rectangle(lo, *(hi - lo), fill=False, edgecolor="0.4", lw=0.6,
-                                   ls="--"))
-    wp = np.asarray(result.plan.waypoints)
-    ax.plot(wp[:, 0], wp[:, 1], "o--", color="tab:blue", ms=4, lw=1, label="coarse route")
-    if result.references:
-        r = np.concatenate(result.references)
-        ax.plot(r[:, 0], r[:, 1], ".", color="tab:orange", ms=2, alpha=0.4,
-                label="references")
-    ax.plot(result.samples[:, 0], result.samples[:, 1], "-", color="tab:red", lw=1.2,
-            label="trajectory (plant)")
-    ax.plot(*wp[0], "o", color="k", ms=6, mfc="none")
-    ax.plot(*wp[-1], "*", color="k", ms=10)
-    if f.bounds is not None:
-        ax.set_xlim(f.bounds[0][0], f.bounds[1][0])
-        ax.set_ylim(f.bounds[0][1], f.bounds[1][1])
-    ax.set_aspect("auto")
-    ax.set_xlabel(result.axis_labels[0])
-    ax.set_ylabel(result.axis_labels[1])
-    j = result.to_json()
-    ax.set_title(f"{f.name}: {'reached' if result.reached else 'not reached'} in "
-                 f"{result.steps} steps ({result.sim_time_s:.2f} s), "
-                 f"{'COLLIDED' if result.collided else 'no collision'}, "
-                 f"p99 solve {j['p99_solve_ms']:.2f} ms", fontsize=9)
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    space_of(result.field.dim).plot_sim(result, path)
