@@ -142,10 +142,17 @@ def direction_code(d: np.ndarray) -> np.ndarray:
 
 def pair_codes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """:func:`direction_code` of ``b - a`` by comparisons (broadcast), as ``uint8``."""
-    gt, lt = b > a, b < a
-    code = np.zeros(np.broadcast_shapes(a.shape, b.shape)[:-1], dtype=np.uint8)
+    code = None
     for k in range(a.shape[-1]):
-        code = code * np.uint8(3) + (1 + gt[..., k].astype(np.uint8) - lt[..., k])
+        ak, bk = a[..., k], b[..., k]
+        s = (bk > ak).astype(np.uint8)   # sign + 1, in place: 0, 1 or 2
+        s += 1
+        s -= bk < ak
+        if code is None:
+            code = s
+        else:
+            code *= 3
+            code += s
     return code
 
 

@@ -74,6 +74,10 @@ from shovel.planning.coarse.space import space_of
 #: Length tolerance of the segment test, relative to the field's scale.
 REL_TOL = 1e-9
 
+#: Most source rows per block of the graph's pairs: small blocks keep the (rows x nodes)
+#: matrices in the cache (measured fastest in both dimensions, bench/planner*.py).
+SOURCE_ROWS = 128
+
 
 @dataclass(frozen=True)
 class Adjacency:
@@ -285,7 +289,8 @@ def _visible_pairs(points: np.ndarray, blocked: np.ndarray, terminal: np.ndarray
     bits = code_bits(blocked)
     pair_filter = None if pieces.pair_filter is None else pieces.pair_filter(points)
     rows_per_block = max(1, min((2 * BLOCK_ELEMENTS) // max(1, n_box),
-                                (2 * BLOCK_ELEMENTS) // max(1, n_pts), pieces.max_sources))
+                                (2 * BLOCK_ELEMENTS) // max(1, n_pts), SOURCE_ROWS,
+                                pieces.max_sources))
     edges_all, kept_all = [], []
     for a in range(0, n_pts - 1, rows_per_block):
         b = min(n_pts - 1, a + rows_per_block)
