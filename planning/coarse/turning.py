@@ -59,6 +59,14 @@ minimizes true lengths. A turning circle of radius ``r`` is the case ``sx = sy =
 corner ellipse is centred on the node; its reference point lies on the bisector of the
 *scaled* corner, i.e. ``(±sx, ±sy)/√2`` from the node in the true plane.
 
+In both dimensions
+------------------
+The turning shape (:class:`TurnShape`, :func:`turn_shape`) and the smooth route's
+lengths, samples and clearance (:func:`segment_lengths`, :func:`sample_route`,
+:func:`route_enters_obstacles`) are written here once for a 2D and a 3D field; what
+differs in space (the ellipsoid's limits, arcs in a tilted plane, the search without
+corner states) is in :mod:`.turning3d`, chosen by :mod:`.space`.
+
 References
 ----------
 [1] Y. Kuwata, "Real-time Trajectory Design for Unmanned Aerial Vehicles using Receding
@@ -853,7 +861,7 @@ def _segments(chain: list[int], tg: TurningGraph, shape: TurnShape) -> list[dict
 
 
 # ---------------------------------------------------------------------------------------
-# the smooth route: lengths, samples, exact clearance, drawing
+# the smooth route (2D and 3D): lengths, samples, exact clearance; drawing (2D)
 
 
 def _arc_params(seg: dict) -> tuple[np.ndarray, np.ndarray, float, float, float]:
