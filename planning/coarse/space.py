@@ -17,7 +17,8 @@ that scipy and matplotlib stay out of start-up)::
     space.plot_plan(plan, "out.png")
 
 Callers outside the coarse planner (the controller, the simulator, the daemon and the
-CLI) ask this module and nothing else which dimension they are in.
+CLI) never test the dimension themselves: they call the dimension-general functions, or
+ask this module.
 """
 
 from __future__ import annotations
@@ -31,15 +32,11 @@ _PACKAGE = "shovel.planning.coarse"
 
 
 class _Part:
-    """A part that differs by dimension: ``"module:name"`` in the plane and in space,
-    resolved (and imported) on access through a :class:`Space`."""
+    """A part that differs by dimension, ``"module:name"`` in the plane and in space,
+    resolved (and its module imported) when read through a :class:`Space`."""
 
-    def __init__(self, plane: str, space: str, doc: str) -> None:
+    def __init__(self, plane: str, space: str) -> None:
         self.where = {2: plane, 3: space}
-        self.__doc__ = doc
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
 
     def __get__(self, space: Space | None, owner: type | None = None) -> Any:
         if space is None:
@@ -59,28 +56,35 @@ class Space:
     keep_unpruned : whether ``shovel plan --plot`` draws the graph before pruning (fig.
         4.1a; only the plane's picture has a panel for it).
     ellipse : what the turning ellipse is called ("ellipse", "ellipsoid").
+
+    The parts, one line each in the class body (the plane's, then the space's):
+
+    visibility : the visibility graph's pieces
+        (:class:`~shovel.planning.coarse.visibility.GraphPieces`: nodes, direction index,
+        seams, pair filter) for :func:`~shovel.planning.coarse.visibility.visibility_graph`
+        and :func:`~shovel.planning.coarse.visibility.segments_clear`.
+    turn_ellipse : ``(radius, axis_limits) -> semi-axes`` of the turning ellipse
+        (ellipsoid), for :func:`~shovel.planning.coarse.turning.turn_shape`.
+    turning_dijkstra : the modified reverse Dijkstra with turning limits (§4.4).
+    plan_class : what :func:`~shovel.planning.coarse.planner.plan` returns (``Plan``,
+        ``Plan3D``).
+    arc_length, sampler, arcs_enter : one arc segment's true length, the route's samples
+        and whether arc segments enter an obstacle, for the smooth route's functions in
+        :mod:`.turning`.
+    plot_plan, plot_field, plot_sim : the pictures (matplotlib, imported when drawing).
     """
 
-    # planning (§4.1-4.5)
-    visibility = _Part("visibility:PLANE", "visibility3d:SPACE",
-                       "The visibility graph's pieces: nodes, direction index, seams.")
-    turn_ellipse = _Part("turning:ellipse_semi_axes", "turning3d:ellipsoid_semi_axes",
-                         "Semi-axes of the turning ellipse (ellipsoid) a request asks for.")
-    turning_dijkstra = _Part("turning:turning_dijkstra", "turning3d:turning_dijkstra_3d",
-                             "The modified reverse Dijkstra with turning limits (§4.4).")
-    plan_class = _Part("planner:Plan", "planner3d:Plan3D", "The result of planner.plan().")
-    # the smooth route (turning.segment_lengths, sample_route, route_enters_obstacles)
-    arc_length = _Part("turning:arc_segment_length", "turning3d:arc_segment_length_3d",
-                       "True length of one arc segment.")
-    sampler = _Part("turning:sample_plane_route", "turning3d:sample_route_3d",
-                    "The smooth route sampled every ds of arc length.")
-    arcs_enter = _Part("turning:arc_segments_enter", "turning3d:arc_segments_enter_3d",
-                       "Whether each arc segment enters an obstacle or leaves the bounds.")
-    # pictures (matplotlib, imported inside these modules' functions)
-    plot_plan = _Part("plot:plot_plan", "plot3d:plot_plan_3d", "Draw a plan to a PNG.")
-    plot_field = _Part("plot:plot_field", "plot3d:plot_field_3d", "Draw a field to a PNG.")
-    plot_sim = _Part("plot:plot_sim", "plot3d:plot_sim_3d",
-                     "Draw a closed-loop simulation to a PNG.")
+    # part = _Part(the plane's, the space's)
+    visibility = _Part("visibility:PLANE", "visibility3d:SPACE")
+    turn_ellipse = _Part("turning:ellipse_semi_axes", "turning3d:ellipsoid_semi_axes")
+    turning_dijkstra = _Part("turning:turning_dijkstra", "turning3d:turning_dijkstra_3d")
+    plan_class = _Part("planner:Plan", "planner3d:Plan3D")
+    arc_length = _Part("turning:arc_segment_length", "turning3d:arc_segment_length_3d")
+    sampler = _Part("turning:sample_plane_route", "turning3d:sample_route_3d")
+    arcs_enter = _Part("turning:arc_segments_enter", "turning3d:arc_segments_enter_3d")
+    plot_plan = _Part("plot:plot_plan", "plot3d:plot_plan_3d")
+    plot_field = _Part("plot:plot_field", "plot3d:plot_field_3d")
+    plot_sim = _Part("plot:plot_sim", "plot3d:plot_sim_3d")
 
     def __init__(self, dim: int, rig_file: str, keep_unpruned: bool, ellipse: str) -> None:
         self.dim = dim
