@@ -293,7 +293,7 @@ def turning_dijkstra_3d(graph: Any, field_: Any, shape: TurnShape) -> TurningRou
     node is placed in the plane of the two legs (:func:`place_turns`) and the connection
     accepted only if feasible ((i)-(iii), module docstring) and shorter; (6, 8) until the
     start is fixed. The loop is :func:`~shovel.planning.coarse.search.label_setting`,
-    relaxing by :func:`_turn_offers`; each step's connections are tested together,
+    relaxing by :class:`_TurnOffers`; each step's connections are tested together,
     vectorized. Raises :class:`NoPath` naming the turning limit.
     """
     scale = shape.scale

@@ -187,7 +187,7 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
     field : the obstacle field.
     check_bounds : also require both ends within the closed bounds (then, the bounds
         being convex, the whole segment is).
-    seams : the field's seams if already computed (:data:`GraphPieces.seams`).
+    seams : the field's seams if already computed (``seams`` of :class:`GraphPieces`).
 
     Returns
     -------
@@ -537,8 +537,8 @@ def graph_nodes(field: Field, start: np.ndarray,
 
 def _plane_nodes(field: Field, start: np.ndarray, goal: np.ndarray, spacing: Any,
                  scale: float) -> tuple[np.ndarray, np.ndarray, None]:
-    """:data:`GraphPieces.nodes` in the plane: the corners (routes bend only there, so no
-    edge points are needed: ``spacing`` is unused)."""
+    """``nodes`` of the plane's :class:`GraphPieces`: the corners (routes bend only there,
+    so no edge points are needed: ``spacing`` is unused)."""
     points, blocked = graph_nodes(field, start, goal)
     return points, blocked, None
 

@@ -365,7 +365,7 @@ def runs_in_union_interior(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
 
 @dataclass(frozen=True)
 class FaceSeams:
-    """The seams of a 3D field (:data:`GraphPieces.seams
+    """The seams of a 3D field (``seams`` of the space's :class:`GraphPieces
     <shovel.planning.coarse.visibility.GraphPieces>`): a segment lying in a face plane of
     a box it meets may run in the union's interior without entering any open box (between
     two boxes sharing a face, four round a common edge, three...); those segments are
@@ -517,7 +517,7 @@ def _consecutive_on_lines(i: np.ndarray, j: np.ndarray, code: np.ndarray,
 
 def _space_nodes(field: Field, start: np.ndarray, goal: np.ndarray, spacing: float | None,
                  scale: float) -> tuple[np.ndarray, np.ndarray, Nodes3D]:
-    """:data:`GraphPieces.nodes <shovel.planning.coarse.visibility.GraphPieces>` in space:
+    """``nodes`` of the space's :class:`~shovel.planning.coarse.visibility.GraphPieces`:
     the corners and edge points of :func:`graph_nodes_3d` (``spacing`` in field units, the
     field divided by ``scale``), with their direction table and their :class:`Nodes3D` in
     field units."""
@@ -531,8 +531,9 @@ def _space_nodes(field: Field, start: np.ndarray, goal: np.ndarray, spacing: flo
 
 
 def _line_filter(points: np.ndarray) -> Any:
-    """:data:`GraphPieces.pair_filter <shovel.planning.coarse.visibility.GraphPieces>` in
-    space: :func:`_consecutive_on_lines` of the graph's points."""
+    """``pair_filter`` of the space's
+    :class:`~shovel.planning.coarse.visibility.GraphPieces`: :func:`_consecutive_on_lines`
+    of the graph's points."""
     return partial(_consecutive_on_lines, line_next=_next_on_lines(points))
 
 
