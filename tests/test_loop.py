@@ -101,25 +101,39 @@ def test_loop_keeps_absolute_deadlines_and_times_every_phase(cfg):
     timing = [m for t, m in records if t == "/timing"]
     states = [m for t, m in records if t == "/state"]
     assert len(states) == len(timing) == loop.cycle
-    assert abs(loop.cycle - 1.2 / cfg.step) <= 2
-    # absolute deadlines: the n-th wake-up is at origin + n·step, lateness does not add up
+    # The grid has a slot every step from the origin. A cycle that ends past the next
+    # deadline (load) makes the next run at once, and the slots that went by meanwhile are
+    # skipped and counted (daemon/loop.py, overrun policy): so how many cycles 1.2 s holds
+    # depends on the machine, but the n-th cycle ran in slot n + (slots skipped before it),
+    # every slot up to the last cycle's is a cycle or a skip, and the run stopped at the
+    # first cycle to end past its duration.
+    sch = loop.scheduler
+    missed = np.array([m["missed"] for m in timing])
+    slot = np.arange(loop.cycle) + missed
+    assert np.all(np.diff(missed) >= 0) and [s["missed"] for s in states] == missed.tolist()
+    assert loop.cycle + sch.missed == sch.slot + 1 == slot[-1] + 1
+    assert sch.slot * cfg.step < 1.2 + cfg.step
+    # absolute deadlines: the n-th wake-up is at origin + slot·step, lateness does not add up
     wake = np.array([s["t"] for s in states])
-    k = np.arange(len(wake))
-    late = wake - (loop.scheduler.origin + k * cfg.step)
+    late = wake - (sch.origin + slot * cfg.step)
     assert np.allclose(late * 1e3, [m["lateness_ms"] for m in timing], atol=1e-6)
     assert np.all(late >= 0)
-    # relative sleeps ("now + step") would fall behind by every cycle's work and lateness
-    # (~0.3 ms a cycle, > 10 ms over the run); absolute deadlines do not accumulate it
-    assert np.median(late[-10:]) - np.median(late[:10]) < 3e-3
+    # relative sleeps ("now + step") would wake a cycle no earlier than the last one's
+    # lateness plus its work, so lateness would only grow from slot to slot (~0.3 ms a
+    # cycle on a quiet machine, more under load); on the grid each cycle's is its own
+    compute = np.array([m["compute_ms"] for m in timing]) / 1e3
+    next_slot = np.diff(slot) == 1
+    assert np.any(late[1:][next_slot] < (late[:-1] + compute[:-1])[next_slot])
     assert set(states[0]["timing"]) >= {"read", "estimate", "reference", "solve", "write",
                                         "publish", "lateness"}
     assert set(timing[0]["phases"]) >= {"read", "requests", "estimate", "solve", "write",
                                         "publish", "log"}
     assert {s["mode"] for s in states} == {"idle"}
     assert [s["cycle"] for s in states] == list(range(loop.cycle))
-    # the controller got the true time between readings, which is the step on the whole
+    # the controller got the true time between readings, which is the time between the
+    # wake-ups on the whole (a step, or more across skipped slots)
     assert ctl.dts == [m["dt"] for m in timing]
-    assert abs(np.median(ctl.dts[1:]) - cfg.step) < 0.002
+    assert abs(np.median(np.diff(wake) - ctl.dts[1:])) < 0.002
 
 
 def test_overrun_is_counted_and_the_controller_gets_the_true_dt(cfg):
