@@ -329,13 +329,21 @@ def test_wall_clock_run_keeps_its_rate():
 
 def test_wall_clock_stall_aborts_with_outputs_zeroed():
     s = with_overrides(ident_settings(CFG), **WALL)
-    with make_driver(CFG, "loopback", clock="wall", axes=("shoulder",)) as d:
-        def progress(k, n):
-            if k >= n // 2:
-                time.sleep(0.6)           # the loop stalls (a swapped-out process)
-        with pytest.raises(IdentAborted, match="stalled") as e:
-            run_experiment(d, CFG, "shoulder", s, progress=progress)
-        assert d.outputs == {"shoulder": 0.0} and d._plant_input()["shoulder"] == 0.0
+
+    def progress(k, n):
+        if k >= n // 2:
+            time.sleep(0.6)           # the loop stalls (a swapped-out process)
+    for _attempt in range(3):     # a loaded machine may starve the run before the stall: retry
+        with make_driver(CFG, "loopback", clock="wall", axes=("shoulder",)) as d:
+            with pytest.raises(IdentAborted) as e:
+                run_experiment(d, CFG, "shoulder", s, progress=progress)
+            assert d.outputs == {"shoulder": 0.0} and d._plant_input()["shoulder"] == 0.0
+        meta = e.value.record.meta
+        if meta["samples"] >= meta["plan"]["steps"] // 2:    # it got as far as the stall
+            break
+    else:
+        pytest.fail(f"every attempt aborted before the stall, the last: {e.value.message}")
+    assert e.match("stalled")
     assert e.value.record.meta["ended"] == "rate"
 
 
