@@ -9,17 +9,11 @@ import pytest
 from can_board_sim import CANBoardSim
 
 from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError, StaleReading
-from shovel.config.rig import load_config
 from shovel.drivers import can_io, pwm
 from shovel.drivers.can_io import CANIODriver
 from shovel.drivers.registry import make_driver
 
 _n = itertools.count()
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
 
 
 @pytest.fixture

@@ -3,10 +3,8 @@
 import numpy as np
 import pytest
 
-from shovel.config.rig import load_config
 from shovel.planning.coarse.field import parse_field
 from shovel.planning.control.controller import PlaneController
-from shovel.planning.control.models import load_models
 from shovel.planning.control.plant import LoopbackPlant
 from shovel.planning.study.sim import SimOptions, simulate
 
@@ -16,16 +14,6 @@ FIELD = parse_field({
     "name": "two-boxes", "bounds": [-10, 30, 10, 130],
     "obstacles": [{"min": [-2, 70], "max": [2, 90]}, {"min": [3, 50], "max": [5, 65]}]})
 ROUTE = np.array([[-6.0, 80.0], [-2, 70], [2, 70], [6.0, 80.0]])
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
-
-
-@pytest.fixture(scope="module")
-def models(cfg):
-    return load_models(cfg.models_path, axes=list(cfg.axes))
 
 
 @pytest.mark.parametrize("weights", [f"W{i}" for i in range(1, 9)])

@@ -17,15 +17,9 @@ from shovel.config.errors import (
     NotOpen,
     StaleReading,
 )
-from shovel.config.rig import load_config
 from shovel.drivers.base import Reading
 
 STEP = 0.03
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
 
 
 @pytest.fixture(params=sorted(HARNESSES))

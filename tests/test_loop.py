@@ -15,7 +15,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from shovel.config.rig import load_config
 from shovel.daemon.lifecycle import Lifecycle, Mode
 from shovel.daemon.loop import ControlLoop, Scheduler
 from shovel.drivers.loopback import LoopbackDriver
@@ -53,11 +52,6 @@ class PointController:
                                estimate_ms=0.01, status="solved", fallback=False,
                                slack_active=False,
                                arrived_distance=float(np.linalg.norm(self.target - p)))
-
-
-@pytest.fixture
-def cfg():
-    return load_config()
 
 
 def test_scheduler_runs_late_cycles_at_once_and_keeps_the_grid():

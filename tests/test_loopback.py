@@ -4,22 +4,10 @@ import numpy as np
 import pytest
 
 from shovel.config.errors import InvalidConfig
-from shovel.config.rig import load_config
 from shovel.drivers.base import Reading
 from shovel.drivers.loopback import LoopbackDriver
 from shovel.drivers.registry import DRIVERS, driver_class, make_driver
-from shovel.planning.control.models import load_models
 from shovel.planning.control.plant import LoopbackPlant
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
-
-
-@pytest.fixture(scope="module")
-def models(cfg):
-    return load_models(cfg.models_path, list(cfg.axes))
 
 
 def test_internal_zoh_is_exact_at_the_step(models):

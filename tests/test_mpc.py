@@ -4,25 +4,13 @@ import numpy as np
 import pytest
 
 from shovel.config.errors import InvalidConfig
-from shovel.config.rig import load_config
 from shovel.planning.coarse.field import parse_field
 from shovel.planning.control.controller import PlaneController
 from shovel.planning.control.corridor import route_corridors
 from shovel.planning.control.estimator import KalmanFilter
-from shovel.planning.control.models import load_models
 from shovel.planning.control.mpc import WEIGHT_PRESETS, horizon_weights, parse_weights
 from shovel.planning.control.plant import LoopbackPlant
 from shovel.planning.control.reduction import reduce_model
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
-
-
-@pytest.fixture(scope="module")
-def models(cfg):
-    return load_models(cfg.models_path, axes=list(cfg.axes))
 
 
 # -- reduction --------------------------------------------------------------------------

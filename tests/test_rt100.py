@@ -7,7 +7,7 @@ import pytest
 from rt100_board_sim import RT100BoardSim
 
 from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
-from shovel.config.rig import default_config_path, load_config, parse_config
+from shovel.config.rig import default_config_path, parse_config
 from shovel.drivers import rt100_protocol as proto
 from shovel.drivers.registry import make_driver
 from shovel.drivers.rt100_serial import RT100SerialDriver
@@ -99,8 +99,7 @@ def test_the_reports_60_hz_gives_its_10_hz_per_encoder():
 
 
 # -- the driver --------------------------------------------------------------------------
-def test_step_follows_from_the_rate():
-    cfg = load_config()
+def test_step_follows_from_the_rate(cfg):
     with pytest.raises(InvalidConfig, match="shorter than the 0.045 s"):
         RT100SerialDriver(cfg, port="x", axes=["shoulder", "z", "elbow"])
     d = RT100SerialDriver(config(step=0.05), port="x", axes=["shoulder", "z", "elbow"])
@@ -119,9 +118,9 @@ def test_step_follows_from_the_rate():
         RT100SerialDriver(cfg, port="x", parameters={"z": {"SPEEED": 3}})
 
 
-def test_open_selects_board_1_and_writes_parameters(sim):
+def test_open_selects_board_1_and_writes_parameters(sim, cfg):
     sim.board = 0
-    d = make_driver(load_config(), kind="serial", port=sim.port,
+    d = make_driver(cfg, kind="serial", port=sim.port,
                     parameters={"z": {"SPEED": 30, "max_force": 20}})
     d.open()
     assert sim.board == 1
@@ -132,8 +131,7 @@ def test_open_selects_board_1_and_writes_parameters(sim):
     d.close()
 
 
-def test_no_port_and_bad_port():
-    cfg = load_config()
+def test_no_port_and_bad_port(cfg):
     with pytest.raises(InvalidConfig, match="needs port"):
         RT100SerialDriver(cfg).open()
     d = RT100SerialDriver(cfg, port="/dev/does-not-exist")
@@ -142,8 +140,8 @@ def test_no_port_and_bad_port():
     assert d.health().fault == "link_lost"
 
 
-def test_command_integrates_into_a_set_point(sim):
-    d = RT100SerialDriver(load_config(), port=sim.port)
+def test_command_integrates_into_a_set_point(sim, cfg):
+    d = RT100SerialDriver(cfg, port=sim.port)
     d.open()
     g, T = d.gain["shoulder"], d.step
     for _ in range(10):
@@ -155,9 +153,9 @@ def test_command_integrates_into_a_set_point(sim):
     d.close()
 
 
-def test_set_point_does_not_wind_up(sim):
+def test_set_point_does_not_wind_up(sim, cfg):
     sim.stick(SHOULDER)
-    d = RT100SerialDriver(load_config(), port=sim.port, stall_time_s=0)
+    d = RT100SerialDriver(cfg, port=sim.port, stall_time_s=0)
     d.open()
     for _ in range(30):
         d.read()
@@ -166,8 +164,8 @@ def test_set_point_does_not_wind_up(sim):
     d.close()
 
 
-def test_cable_pulled_mid_move(sim):
-    d = RT100SerialDriver(load_config(), port=sim.port, timeout_s=0.1)
+def test_cable_pulled_mid_move(sim, cfg):
+    d = RT100SerialDriver(cfg, port=sim.port, timeout_s=0.1)
     d.open()
     for _ in range(10):
         d.read()
@@ -194,8 +192,8 @@ def test_cable_pulled_mid_move(sim):
     assert sim.stops and sim.stops[-1] == (1, proto.StopMode.DEAD)
 
 
-def test_a_burst_of_garbage_is_survived(sim):
-    d = RT100SerialDriver(load_config(), port=sim.port)
+def test_a_burst_of_garbage_is_survived(sim, cfg):
+    d = RT100SerialDriver(cfg, port=sim.port)
     d.open()
     d.read()
     sim.garbage(7)
@@ -207,8 +205,8 @@ def test_a_burst_of_garbage_is_survived(sim):
     d.close()
 
 
-def test_a_noisy_line_is_a_protocol_fault(sim):
-    d = RT100SerialDriver(load_config(), port=sim.port, retries=1)
+def test_a_noisy_line_is_a_protocol_fault(sim, cfg):
+    d = RT100SerialDriver(cfg, port=sim.port, retries=1)
     d.open()
     d.read()
     d.write({"z": 0.5})

@@ -13,7 +13,6 @@ from shovel.config import CONFIG_DIR
 from shovel.config.rig import load_config
 from shovel.daemon.cli import main
 from shovel.planning.coarse.field import load_field
-from shovel.planning.control.models import load_models
 from shovel.planning.study.sim import SimOptions, simulate
 
 
@@ -29,12 +28,8 @@ def rig(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cfg(rig):
+    """The shipped rig read from the copy ``rig`` (conftest's ``models`` follows it)."""
     return load_config(rig)
-
-
-@pytest.fixture(scope="module")
-def models(cfg):
-    return load_models(cfg.models_path, axes=list(cfg.axes))
 
 
 @pytest.mark.parametrize("name", ["constrained", "unconstrained"])
