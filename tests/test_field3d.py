@@ -443,15 +443,21 @@ def test_turning_ellipsoid_from_the_three_axis_rig(capsys):
         space_axis_limits(load_config())
 
 
+def random_arc_planes(rng: np.random.Generator, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``m`` random arc planes, each spanned by a unit ``u`` and a unit ``w`` normal to it."""
+    u = rng.normal(size=(m, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(u, rng.normal(size=(m, 3)))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    return u, w
+
+
 def test_arcs_against_boxes_match_sampling():
     from shovel.planning.coarse.turning3d import Arcs, arcs_enter_boxes_3d
 
     rng = np.random.default_rng(5)
     m = 400
-    u = rng.normal(size=(m, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    w = np.cross(u, rng.normal(size=(m, 3)))
-    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    u, w = random_arc_planes(rng, m)
     u[:100], w[:100] = [1, 0, 0], [0, 1, 0]           # arcs in axis planes too
     arcs = Arcs(rng.uniform(-1, 1, (m, 3)), u, w, rng.uniform(-4, 4, m),
                 rng.uniform(0, 2 * math.pi, m), rng.choice([-1.0, 1.0], m))
@@ -475,10 +481,7 @@ def test_elliptic_arc_lengths_match_integration():
 
     rng = np.random.default_rng(2)
     m = 50
-    u = rng.normal(size=(m, 3))
-    u /= np.linalg.norm(u, axis=1, keepdims=True)
-    w = np.cross(u, rng.normal(size=(m, 3)))
-    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    u, w = random_arc_planes(rng, m)
     arcs = Arcs(np.zeros((m, 3)), u, w, rng.uniform(-4, 4, m), rng.uniform(0, 2 * math.pi, m),
                 rng.choice([-1.0, 1.0], m))
     scale = np.array([0.3, 3.0, 1.2])

@@ -30,6 +30,18 @@ MAX_REASON = 1000
 FAST = settings(max_examples=int(os.environ.get("SHOVEL_FUZZ_EXAMPLES", "150")), deadline=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
+def load_bytes(tmp_path_factory, name: str, data: bytes, load) -> ShovelError | None:
+    """Write ``data`` to a file ``name`` in a fresh folder and ``load`` it: None if it
+    loads, the :class:`ShovelError` if it is refused (any other exception propagates)."""
+    p = tmp_path_factory.mktemp(name.split(".")[0]) / name
+    p.write_bytes(data)
+    try:
+        load(p)
+    except ShovelError as e:
+        return e
+    return None
+
+
 def check_field_or_typed_error(obj) -> None:
     try:
         f = parse_field(obj, source="hostile", max_obstacles=50)
@@ -93,11 +105,9 @@ def test_parse_field_named_cases():
 @FAST
 @given(st.binary(max_size=300))
 def test_load_field_random_bytes(tmp_path_factory, data):
-    p = tmp_path_factory.mktemp("f") / "hostile.json"
-    p.write_bytes(data)
-    try:
-        load_field(p, max_obstacles=50)
-    except ShovelError as e:
+    e = load_bytes(tmp_path_factory, "hostile.json", data,
+                   lambda p: load_field(p, max_obstacles=50))
+    if e is not None:
         assert e.code in {"invalid_field", "out_of_bounds"} and len(e.message) <= MAX_REASON
 
 
@@ -180,11 +190,8 @@ def test_parse_config_random(data):
 @FAST
 @given(st.binary(max_size=400))
 def test_load_config_random_bytes(tmp_path_factory, data):
-    p = tmp_path_factory.mktemp("c") / "rig.toml"
-    p.write_bytes(data)
-    try:
-        load_config(p)
-    except ShovelError as e:
+    e = load_bytes(tmp_path_factory, "rig.toml", data, load_config)
+    if e is not None:
         assert e.code == "invalid_config" and len(e.message) <= MAX_REASON
 
 
