@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from shovel.daemon.logger import read_log
@@ -91,6 +93,23 @@ class Recorder:
         time.sleep(seconds)
         with self.lock:
             return [s for s in (self._at(i) for i in range(start, self.seen)) if s is not None]
+
+
+@contextmanager
+def running_rig(log_dir: Path) -> Iterator[tuple]:
+    """The daemon on the default (loopback) rig logging to ``log_dir``, a bus client and
+    a :class:`Recorder` on it, as ``(daemon, client, recorder)``; afterwards the client is
+    closed and the daemon killed if it still runs (a test may have stopped it itself)."""
+    from shovel.daemon.spawn import DaemonProcess
+
+    d = DaemonProcess(log_dir).start()
+    c = d.client()
+    try:
+        yield d, c, Recorder(c)
+    finally:
+        c.close()
+        if d.running():
+            d.kill()
 
 
 def _brief(s: dict | None) -> str:

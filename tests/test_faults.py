@@ -22,6 +22,7 @@ from rig_watch import (
     assert_every_cycle,
     log_records,
     rig_file,
+    running_rig,
     start_move,
     zero_outputs,
 )
@@ -47,13 +48,8 @@ RATE_FLOOR = 0.75 / STEP
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    d = DaemonProcess(tmp_path_factory.mktemp("faults")).start()
-    c = d.client()
-    rec = Recorder(c)
-    yield d, c, rec
-    c.close()
-    if d.running():
-        d.kill()
+    with running_rig(tmp_path_factory.mktemp("faults")) as r:
+        yield r
 
 
 def fault_state(rec: Recorder, kind: str, cycles: int) -> dict:

@@ -17,10 +17,9 @@ import pytest
 from hostile import fields_like, hostile_numbers, json_values, vec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rig_watch import FIELD, UNRELATED_MISSES, Recorder, log_records
+from rig_watch import FIELD, UNRELATED_MISSES, log_records, running_rig
 
 from shovel.config.rig import load_config
-from shovel.daemon.spawn import DaemonProcess
 
 CFG = load_config()
 LIMITS = CFG.limits
@@ -33,15 +32,10 @@ FUZZ = settings(max_examples=int(os.environ.get("SHOVEL_FUZZ_EXAMPLES", "60")), 
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    d = DaemonProcess(tmp_path_factory.mktemp("hostile")).start()
-    c = d.client()
-    rec = Recorder(c)
-    rec.during(1.5)  # past the start-up (first late cycles, lazy imports)
-    WINDOW.setdefault("start_ns", time.time_ns())
-    yield d, c, rec
-    c.close()
-    if d.running():
-        d.kill()
+    with running_rig(tmp_path_factory.mktemp("hostile")) as (d, c, rec):
+        rec.during(1.5)  # past the start-up (first late cycles, lazy imports)
+        WINDOW.setdefault("start_ns", time.time_ns())
+        yield d, c, rec
 
 
 def encode(obj) -> bytes:
