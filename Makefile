@@ -1,12 +1,17 @@
 # Two commands on a fresh machine with Python 3.11 and make:
-#   make demo   the main job on the embedded default (the loopback rig)
-#   make test   ruff + the whole test suite
+#   make demo        the main job on the embedded default (the loopback rig)
+#   make test        ruff + the whole test suite (what CI runs, .ci/run)
+# and, while editing:
+#   make test-fast   ruff + the tests not marked slow (no daemon, no study or
+#                    identification run, no wall-clock board simulator; what slow means:
+#                    tests/conftest.py) with fewer fuzz examples: a check between edits in
+#                    well under a minute, not a substitute for `make test` before a push
 PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +30,10 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	SHOVEL_FUZZ_EXAMPLES=40 $(BIN)/pytest -q -m "not slow"
 
 bench: $(STAMP)
 	$(BIN)/python bench/planner.py

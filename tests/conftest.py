@@ -16,9 +16,12 @@ their modules: a fixture cannot feed a module's constants.
 
 Markers (registered in ``pyproject.toml``, ``--strict-markers`` refuses any other)
     ``slow``
-        Takes a few seconds or more: every ``e2e`` test, and the offline runs (the quick
-        study, the wall-clock identification, brute-force references). ``make test-fast``
-        leaves them out (``-m "not slow"``); ``make test`` and CI run everything.
+        Takes a second or more on its own, or a slow module fixture: every ``e2e`` test,
+        the offline runs (the quick study and other closed-loop study runs, simulated
+        identification experiments), the wall-clock back ends of the driver interface
+        suite (``driver_harness.harness_params``), checks against brute-force or sampling
+        oracles, child processes. ``make test-fast`` leaves them out (``-m "not slow"``,
+        and fewer Hypothesis examples); ``make test`` and CI run everything.
     ``e2e``
         Starts the real daemon (``shovel run`` in a subprocess, real Zenoh, real MCAP).
 """

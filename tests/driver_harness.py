@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import time
 
+import pytest
 from can_board_sim import CANBoardSim
 from rt100_board_sim import RT100BoardSim
 
@@ -157,3 +158,11 @@ class CANHarness(RealTimeHarness):
 
 
 HARNESSES = {"loopback": LoopbackHarness, "serial": SerialHarness, "can": CANHarness}
+
+
+def harness_params() -> list:
+    """The back ends' names as the interface suite's parameters; those whose simulator runs
+    on the wall clock (a test takes up to a second or two) are marked ``slow``."""
+    return [pytest.param(k, marks=pytest.mark.slow) if issubclass(h, RealTimeHarness) else k
+            for k, h in sorted(HARNESSES.items())]
+

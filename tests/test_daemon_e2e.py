@@ -23,6 +23,8 @@ from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess
 from shovel.planning.coarse.field import load_field, points_in_obstacles
 
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
+
 FIELD = load_field("narrow-passage")
 #: the simulated rig starts at the field's start
 START_ARGS = ["--sim-start", *map(str, FIELD.start.tolist())]

@@ -5,7 +5,7 @@ import json
 import math
 
 import pytest
-from driver_harness import HARNESSES
+from driver_harness import HARNESSES, harness_params
 
 from shovel.config.errors import (
     AxisStalled,
@@ -22,7 +22,7 @@ from shovel.drivers.base import Reading
 STEP = 0.03
 
 
-@pytest.fixture(params=sorted(HARNESSES))
+@pytest.fixture(params=harness_params())
 def rig(request, cfg):
     h = HARNESSES[request.param](cfg)
     yield h

@@ -30,6 +30,8 @@ from rig_watch import (
 from shovel.config.rig import load_config
 from shovel.daemon.spawn import DaemonProcess
 
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
+
 CFG = load_config()
 STEP = CFG.step
 SAFETY = CFG.section("driver")

@@ -15,6 +15,7 @@ import sys
 import textwrap
 import time
 
+import pytest
 from rig_watch import (
     UNRELATED_MISSES,
     Recorder,
@@ -30,6 +31,8 @@ from shovel.config.rig import load_config
 from shovel.daemon.bus import BusClient
 from shovel.daemon.logger import read_log
 from shovel.daemon.spawn import DaemonProcess, free_endpoint
+
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
 
 STEP = load_config().step
 RATE_FLOOR = 0.75 / STEP

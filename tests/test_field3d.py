@@ -95,6 +95,7 @@ def test_error_falls_as_the_spacing_shrinks_and_stays_within_k_h():
     assert errors[-1] < errors[0] / 100
 
 
+@pytest.mark.slow   # against a sampling oracle
 def test_bound_against_a_fine_reference_on_random_fields():
     rng = np.random.default_rng(7)
     for _ in range(3):
@@ -141,6 +142,7 @@ def test_truck_field_clears_the_bank_and_the_truck_side():
 
 # --- exactness of the segment test -------------------------------------------------------
 
+@pytest.mark.slow   # against a sampling oracle
 def test_segments_match_the_sampling_oracle_on_grid_fields():
     rng = np.random.default_rng(0)
     for _ in range(25):
@@ -188,6 +190,7 @@ def test_direction_table_matches_small_steps():
             assert np.array_equal(table[:, c], points_in_obstacles(mins, maxs, stepped))
 
 
+@pytest.mark.slow
 def test_graph_matches_a_brute_force_reference():
     rng = np.random.default_rng(11)
     for trial in range(8):

@@ -58,6 +58,8 @@ def test_sim_command_takes_the_three_axis_rig_for_a_3d_field(capsys, tmp_path):
     assert code == 2 and "3 numbers" in out["message"]
 
 
+@pytest.mark.slow
+@pytest.mark.e2e
 def test_daemon_accepts_3d_goals(tmp_path):
     from shovel.daemon.spawn import DaemonProcess
 

@@ -21,6 +21,8 @@ from rig_watch import FIELD, UNRELATED_MISSES, log_records, running_rig
 
 from shovel.config.rig import load_config
 
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
+
 CFG = load_config()
 LIMITS = CFG.limits
 SENT = {"goal": 0, "field": 0, "cmd": 0}

@@ -63,6 +63,7 @@ def _matched_poles(fitted: np.ndarray, true: np.ndarray) -> list[tuple[complex, 
     return pairs
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 @pytest.mark.parametrize("axis", ["shoulder", "z"])
 def test_measured_H_matches_true_response(records, axis):
     frf = record_frf(records[axis])
@@ -79,6 +80,7 @@ def test_measured_H_matches_true_response(records, axis):
     assert np.allclose(frf.S[m], S, rtol=0.15) and np.allclose(frf.PS[m], PS, rtol=0.15)
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 @pytest.mark.parametrize("axis", ["shoulder", "z"])
 def test_fit_poles_gain_and_step_response(records, axis):
     ident = identify(records[axis], CFG.step)
@@ -116,6 +118,7 @@ def test_fit_recovers_exact_response(axis):
     assert fit.errors()["mag_db_max"] < 1e-6
 
 
+@pytest.mark.slow   # a simulated experiment of 24 s or more
 def test_quantization_only_spare_poles_are_pruned_or_damped():
     """Whole-count encoders without noise: the quantization error is not white and an
     order-4 fit spends its spare pair on a dipole the data do not need. It is pruned
@@ -138,6 +141,7 @@ def test_quantization_only_spare_poles_are_pruned_or_damped():
     # when the encoder noise makes the data show it (test_fit_poles_gain_and_step_response)
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 def test_written_model_loads_for_the_mpc(records, tmp_path):
     ident = identify(records["z"], CFG.step)
     out = write_model_file(tmp_path / "models.toml", CFG, ident.discrete, header="test")
@@ -155,6 +159,7 @@ def test_written_model_loads_for_the_mpc(records, tmp_path):
     assert load_models(again)["z"].dt is None and "elbow" in load_models(again)
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 def test_record_roundtrip_and_cli_from_record(records, tmp_path, capsys):
     rec = records["shoulder"]
     path = rec.save(tmp_path / "shoulder.npz")
@@ -179,6 +184,7 @@ def test_record_roundtrip_and_cli_from_record(records, tmp_path, capsys):
     assert len(json.loads(capsys.readouterr().out)["model"]["poles"]) == 2
 
 
+@pytest.mark.slow   # a simulated experiment of 24 s or more
 def test_cli_runs_the_loopback_experiment(tmp_path, capsys):
     rec = tmp_path / "z.npz"
     code = cli.main(["ident", "--axis", "z", "--duration", "30", "--json", "--record",
@@ -285,6 +291,7 @@ def test_guard_band_stops_the_run():
     assert e.value.record.meta["ended"] == "guard"
 
 
+@pytest.mark.slow   # a simulated experiment of 24 s or more
 def test_sine_only_check_reads_H_at_the_sines():
     s = with_overrides(ident_settings(CFG), duration=24.0, excitation="sines",
                        sine_check=(1.0, 3.0, 6.0, 9.0))
@@ -310,6 +317,7 @@ WALL = {"rate": 20.0, "duration": 2.0, "settle": 0.5, "fade": 0.5, "resolution":
         "band": (0.5, 5.0), "noise_corner": 5.0}
 
 
+@pytest.mark.slow   # seconds of real time
 def test_wall_clock_run_keeps_its_rate():
     s = with_overrides(ident_settings(CFG), **WALL)
     rec = None
@@ -327,6 +335,7 @@ def test_wall_clock_run_keeps_its_rate():
     assert abs(rec.t[-1] - (rec.t.size - 1) * 0.05) < 0.1
 
 
+@pytest.mark.slow   # seconds of real time
 def test_wall_clock_stall_aborts_with_outputs_zeroed():
     s = with_overrides(ident_settings(CFG), **WALL)
 
@@ -360,6 +369,7 @@ def test_band_limited_noise_spectrum():
     assert abs(np.corrcoef(w, w2)[0, 1]) < 0.02
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 def test_measurement_uses_only_the_measure_phase(records):
     rec = records["z"]
     m = rec.measured()
@@ -388,6 +398,7 @@ def test_bad_ident_config(tmp_path, ident_tbl, match):
         ident_settings(cfg)
 
 
+@pytest.mark.slow   # records: 180 s of each axis simulated once (~14 s)
 def test_shovel_sim_reaches_the_goal_with_identified_models(records, tmp_path, capsys):
     """The identified shoulder and z models, written where the rig's model file goes,
     drive ``shovel sim`` (MPC + loopback plant) to the goal without a collision."""

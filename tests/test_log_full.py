@@ -11,6 +11,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from shovel.daemon.logger import read_log
 
 WRITER = textwrap.dedent("""
@@ -35,6 +37,7 @@ WRITER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow   # a writer process under a file-size limit
 def test_full_disk_abandons_the_file_counts_the_loss_and_reopens(tmp_path):
     out = subprocess.run([sys.executable, "-c", WRITER, str(tmp_path), str(64 * 1024)],
                          capture_output=True, text=True, timeout=120)

@@ -22,6 +22,8 @@ from rig_watch import ACROSS, FIELD
 from shovel.config import CONFIG_DIR
 from shovel.daemon.spawn import DaemonProcess, free_endpoint
 
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
+
 ZENOH_DIR = CONFIG_DIR / "zenoh"
 RIG = "rt100"
 COMMAND_KEYS = ("goal", "field", "cmd")

@@ -99,6 +99,7 @@ def quick_all(tmp_path_factory):
     return out, json.loads(proc.stdout), proc.stderr
 
 
+@pytest.mark.slow   # the quick study runs once for these (quick_all, ~30 s)
 def test_quick_all_writes_every_table_and_figure(quick_all):
     import matplotlib.image
 
@@ -125,6 +126,7 @@ def test_quick_all_writes_every_table_and_figure(quick_all):
                 assert f"]({f.name})" in md
 
 
+@pytest.mark.slow   # the quick study runs once for these (quick_all, ~30 s)
 def test_quick_all_numbers_are_sane(quick_all):
     out, _, _ = quick_all
     rows = [r for name in study.STUDIES for r in study.read_csv(out / f"{name}.csv")]
@@ -146,6 +148,7 @@ def test_quick_all_numbers_are_sane(quick_all):
         assert unc["steps"] > con["steps"]
 
 
+@pytest.mark.slow   # the quick study runs once for these (quick_all, ~30 s)
 def test_constant_horizon_steps_fall_about_as_one_over_step(quick_all):
     out, _, _ = quick_all
     rows = study.read_csv(out / "constant-horizon.csv")
@@ -161,6 +164,7 @@ def test_constant_horizon_steps_fall_about_as_one_over_step(quick_all):
             assert 0.6 < ratio < 1.6, (env, plant, steps)
 
 
+@pytest.mark.slow   # the quick study runs once for these (quick_all, ~30 s)
 def test_csv_round_trips(quick_all, tmp_path):
     out, _, _ = quick_all
     rows = study.read_csv(out / "weights.csv")
@@ -168,6 +172,7 @@ def test_csv_round_trips(quick_all, tmp_path):
     assert again == rows
 
 
+@pytest.mark.slow   # the quick study runs once for these (quick_all, ~30 s)
 def test_replot_redraws_from_the_csvs_alone(quick_all, tmp_path, capsys):
     import shutil
 
@@ -207,6 +212,7 @@ def test_fields_are_moved_into_the_rigs_travel_only_when_outside():
     assert np.allclose(moved.goal - moved.start, con.goal - con.start)
 
 
+@pytest.mark.slow   # closed-loop study runs
 def test_repeated_runs_give_the_same_motion():
     env = study.default_environment()
     case = study.Case("constrained", "real", dt=0.05, horizon=3, control_horizon=3)
@@ -218,6 +224,7 @@ def test_repeated_runs_give_the_same_motion():
     assert 0 < thrice["p50_solve_ms"] <= thrice["max_solve_ms"]
 
 
+@pytest.mark.slow   # closed-loop study runs
 def test_a_field_outside_the_travel_is_moved_the_user_told_and_cutoffs_recorded(
         tmp_path, capsys):
     from shovel.config import FIELDS_DIR
