@@ -132,7 +132,8 @@ def test_loop_keeps_absolute_deadlines_and_times_every_phase(cfg):
 
 def test_overrun_is_counted_and_the_controller_gets_the_true_dt(cfg):
     ctl = PointController(cfg, slow_cycles={10})
-    loop, drv = _loop(cfg, ctl, [])
+    records = []
+    loop, drv = _loop(cfg, ctl, records)
     loop.start()
     ctl.dts.clear()
     loop.run(max_cycles=25)
@@ -141,7 +142,10 @@ def test_overrun_is_counted_and_the_controller_gets_the_true_dt(cfg):
     assert sch.overruns >= 1 and sch.missed >= 1
     # the cycle after the slow one is told how long it really was (> 2 steps)
     assert ctl.dts[11] > 2 * cfg.step
-    assert abs(np.median(ctl.dts[13:]) - cfg.step) < 0.002
+    # and the later ones the time between their readings again: between their wake-ups,
+    # a step on a quiet machine (a machine under load may skip more slots, or wake late)
+    wake = np.array([m["t"] for t, m in records if t == "/state"])
+    assert abs(np.median(np.diff(wake)[12:] - ctl.dts[13:])) < 0.002
 
 
 def test_fault_mid_move_zeroes_outputs_within_the_cycle_and_needs_reset(cfg):
