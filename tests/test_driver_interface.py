@@ -5,7 +5,7 @@ import json
 import math
 
 import pytest
-from driver_harness import HARNESSES
+from driver_harness import HARNESSES, harness_params
 
 from shovel.config.errors import (
     AxisStalled,
@@ -18,18 +18,12 @@ from shovel.config.errors import (
     StaleReading,
     Unsupported,
 )
-from shovel.config.rig import load_config
 from shovel.drivers.base import Driver, Health, Reading
 
 STEP = 0.03
 
 
-@pytest.fixture(scope="module")
-def cfg():
-    return load_config()
-
-
-@pytest.fixture(params=sorted(HARNESSES))
+@pytest.fixture(params=harness_params())
 def rig(request, cfg):
     h = HARNESSES[request.param](cfg)
     yield h

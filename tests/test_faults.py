@@ -22,12 +22,15 @@ from rig_watch import (
     assert_every_cycle,
     log_records,
     rig_file,
+    running_rig,
     start_move,
     zero_outputs,
 )
 
 from shovel.config.rig import load_config
 from shovel.daemon.spawn import DaemonProcess
+
+pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
 
 CFG = load_config()
 STEP = CFG.step
@@ -47,13 +50,8 @@ RATE_FLOOR = 0.75 / STEP
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    d = DaemonProcess(tmp_path_factory.mktemp("faults")).start()
-    c = d.client()
-    rec = Recorder(c)
-    yield d, c, rec
-    c.close()
-    if d.running():
-        d.kill()
+    with running_rig(tmp_path_factory.mktemp("faults")) as r:
+        yield r
 
 
 def fault_state(rec: Recorder, kind: str, cycles: int) -> dict:
