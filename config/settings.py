@@ -309,10 +309,16 @@ class LogConfig:
     """s, the most a killed daemon can lose; 0.25"""
     rotate_mb: float = setting(512.0, number, lo=1.0)
     """MB; a new file starts past this size; 512"""
-    queue: int = setting(8192, integer, lo=16)
-    """records the logger's queue holds before dropping; 8192"""
+    queue_mb: float = setting(8.0, number, lo=0.0625)
+    """MB of encoded records the logger's queue holds before dropping (requests' topics
+    half of it); 8 (about 90 s of cycles)"""
     compression: str = setting("zstd", choice, options=("zstd", "lz4", "none"))
     """zstd | lz4 | none; zstd"""
+    max_lag: float = setting(1.0, positive, allow_zero=True, unit="s")
+    """s the writer may fall behind (published in the state as ``log_lag_ms``) before it
+    is a ``log_failed`` fault; 0 = no limit; 1"""
+    refused_per_s: float = setting(2.0, positive, allow_zero=True)
+    """refused requests logged a second (as digests; the rest counted); 2"""
 
 
 @dataclass(frozen=True, kw_only=True)

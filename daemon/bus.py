@@ -138,7 +138,9 @@ class DaemonBus:
 
     ``handler(kind, payload) -> reply`` answers the queryable ``kind`` (one of
     :data:`REQUEST_KINDS` that the daemon serves); it runs on that kind's worker thread
-    and any exception it raises becomes a rejected reply, never a dead worker.
+    and any exception it raises becomes a rejected reply, never a dead worker. A payload
+    over ``max_request_bytes`` is refused on Zenoh's thread before it is copied or queued,
+    and ``on_oversized(kind, size, reply)`` is told.
     """
 
     def __init__(self, rig: str, handler: RequestHandler, *,
@@ -146,9 +148,11 @@ class DaemonBus:
                  mode: str = "peer",
                  kinds: Sequence[str] = ("goal", "field", "cmd"), queue_size: int = 8,
                  max_request_bytes: int = MAX_REQUEST_BYTES,
-                 zenoh_file: str | None = None) -> None:
+                 zenoh_file: str | None = None,
+                 on_oversized: Callable[[str, int, dict], None] | None = None) -> None:
         self.keys = Keys(rig)
         self.handler = handler
+        self.on_oversized = on_oversized
         self.listen, self.connect, self.mode = list(listen), list(connect), mode
         self.kinds = tuple(kinds)
         self.queue_size = queue_size
@@ -163,6 +167,8 @@ class DaemonBus:
         self._queues: dict[str, queue.Queue] = {}
         self._entities: list = []
         self._running = False
+        self._served = threading.local()   # the payload a worker thread is answering
+        self.oversized = 0
 
     def open(self) -> None:
         import zenoh
@@ -211,7 +217,23 @@ class DaemonBus:
 
     # -- requests ----------------------------------------------------------------------
     def _enqueue(self, kind: str, q: queue.Queue) -> Callable:
+        limit = self.max_request_bytes
+
         def on_query(query) -> None:
+            # the size is known without copying the payload out of Zenoh's buffers: an
+            # oversized one is refused here, on Zenoh's thread, never queued nor copied
+            size = len(query.payload) if query.payload is not None else 0
+            if size > limit:
+                self.oversized += 1
+                reply = {"accepted": False, "error": "invalid_request",
+                         "reason": f"request of {size} bytes exceeds {limit}"}
+                self._reply(query, reply)
+                if self.on_oversized is not None:
+                    try:
+                        self.on_oversized(kind, size, reply)
+                    except Exception:
+                        pass  # the reply went out; the record is the logger's business
+                return
             try:
                 q.put_nowait(query)
             except queue.Full:
@@ -219,6 +241,11 @@ class DaemonBus:
                 self._reply(query, {"accepted": False, "error": "busy",
                                     "reason": f"busy: {q.qsize()} {kind} requests waiting"})
         return on_query
+
+    def current_payload(self) -> bytes | None:
+        """The payload of the request this (worker) thread is answering, as it came in
+        (the logger digests a refused one); None on any other thread."""
+        return getattr(self._served, "payload", None)
 
     def _reply(self, query, reply: dict) -> None:
         from shovel.daemon.jsonio import dumps
@@ -241,10 +268,13 @@ class DaemonBus:
             self.requests += 1
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
+                self._served.payload = payload
                 reply = self.handler(kind, payload)
             except Exception as e:  # a bug or a hostile request: answer, keep serving
                 reply = {"accepted": False, "error": "internal",
                          "reason": f"internal error: {type(e).__name__}: {e}"}
+            finally:
+                self._served.payload = None
             self._reply(query, reply)
 
     def close(self) -> None:

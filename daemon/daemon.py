@@ -141,9 +141,10 @@ class Daemon:
         d, lg = self.s.daemon, self.s.log
         lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
         self.logger = McapLogger(
-            self.s.log_dir, self.s.rig, queue_size=lg.queue,
+            self.s.log_dir, self.s.rig, queue_bytes=int(lg.queue_mb * 1024 * 1024),
             chunk_size=int(lg.chunk_kb * 1024), flush_interval=lg.flush_interval,
             rotate_bytes=int(lg.rotate_mb * 1024 * 1024), compression=lg.compression,
+            max_lag=lg.max_lag, refused_per_s=lg.refused_per_s,
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
                       "driver": self.driver.kind})
@@ -151,7 +152,7 @@ class Daemon:
         self.bus = DaemonBus(self.s.rig, self.handle, listen=self.s.listen,
                              connect=self.s.connect, kinds=kinds,
                              max_request_bytes=self.cfg.limits.max_request_bytes,
-                             zenoh_file=self.s.zenoh_file)
+                             zenoh_file=self.s.zenoh_file, on_oversized=self._log_oversized)
         self.planner = PlannerProcess(timeout=d.planning_timeout)
         self.loop = ControlLoop(
             self.cfg, self.driver, self.controller, lifecycle,
@@ -159,7 +160,7 @@ class Daemon:
             log=self.logger.log, notifier=self.notifier, range_slack=d.range_slack_counts,
             healthy=lambda: self.logger.alive, log_failure=lambda: self.logger.failure,
             reopen_log=self.logger.reopen, max_fallback_cycles=d.max_fallback_cycles,
-            progress_timeout=d.progress_timeout)
+            progress_timeout=d.progress_timeout, log_lag=lambda: self.logger.lag)
         self.loop.field = self.field
 
     def run(self) -> int:
@@ -280,8 +281,15 @@ class Daemon:
             return self._sim(obj)
         return {"accepted": False, "error": "unknown", "reason": f"no such request {kind!r}"}
 
+    def _log_oversized(self, kind: str, size: int, reply: dict) -> None:
+        """A goal or field request the bus refused for its size, never copied."""
+        if kind in ("goal", "field"):
+            self.logger.log_request("/goal", {"id": None, "event": "rejected" if kind == "goal"
+                                              else "field", **reply}, size)
+
     def _log_goal(self, record: dict) -> None:
-        self.logger.log("/goal", record)
+        # a refusal as the digest of the payload served, rate-limited (daemon/logger.py)
+        self.logger.log_request("/goal", record, self.bus.current_payload())
 
     @staticmethod
     def _verdict(v: Verdict, **extra: Any) -> dict:

@@ -13,6 +13,17 @@ def dumps(obj: Any) -> str:
     return json.dumps(_finite(obj), allow_nan=False)
 
 
+def encode(obj: Any) -> bytes:
+    """Compact JSON bytes at full precision: the C encoder directly when ``obj`` is plain
+    finite JSON (the loop's records, a decoded request), :func:`dumps` otherwise (numpy
+    values, NaN or infinity become null); the walk of :func:`_finite` over every element
+    in Python costs more than the encoding itself."""
+    try:
+        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+    except (TypeError, ValueError):
+        return dumps(obj).encode()
+
+
 def _finite(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None

@@ -1,20 +1,31 @@
-"""The MCAP flight recorder: every cycle of the loop, on a writer thread.
+"""The MCAP flight recorder: every cycle of the loop, on a writer thread (docs/reliability.md).
 
-The loop hands each record to :meth:`McapLogger.log`, which never waits: the record goes
-into a bounded queue, and if that queue is ever full the record is dropped and counted
-(the writer thread then writes a ``/log`` message with the count, so a drop is never
-silent). The writer thread owns the file:
+The loop hands each record to :meth:`McapLogger.log`, which never waits: the record is
+encoded to JSON bytes at once (the C encoder, a few microseconds for a cycle's record) and
+put in a queue bounded in **bytes** (``[log] queue_mb``), so what the queue holds is what it
+counts, whatever a request's record decoded to. A request's topics (``/goal``, ``/plan``,
+anything not in :data:`LOOP_TOPICS`) may fill at most :data:`REQUEST_SHARE` of it: a flood of
+requests never crowds out a cycle. A record that does not fit is dropped and counted (the
+writer then writes a ``/log`` message with the count, by topic, so a drop is never silent).
+The writer thread owns the file:
 
 * JSON messages with JSON Schemas (``jsonschema`` / ``json`` encodings), so Foxglove
-  opens the file directly, on the topics of DESIGN.md (``/state``, ``/command``,
-  ``/goal``, ``/plan``, ``/fault``, ``/timing``) plus ``/log`` for the logger's own events;
+  opens the file directly, on the topics ``/state``, ``/command``, ``/goal``, ``/plan``,
+  ``/fault``, ``/timing`` (docs/daemon.md) plus ``/log`` for the logger's own events;
 * small chunks, closed and flushed to the operating system at least every
-  ``flush_interval`` seconds, so a killed process loses at most that fraction of a second
-  (and :func:`read_messages` reads a truncated file up to its last whole chunk);
+  ``flush_interval`` seconds, so a killed process loses at most that, plus the writer's
+  lag (:attr:`McapLogger.lag`: how long the oldest queued record has waited; the daemon
+  publishes it in the state and faults past ``[log] max_lag``);
+* a refused request is logged as a digest of what came in (size, SHA-256, the first
+  bytes), at most ``refused_per_s`` a second (:meth:`McapLogger.log_request`); the ones
+  over the rate are counted, and the next logged refusal and the closing record say how
+  many and how many bytes;
 * rotation by size: a new file (``...-001.mcap``, ``-002``, ...) once one passes
   ``rotate_bytes``;
-* :meth:`McapLogger.close` writes the summary and footer (the daemon calls it on SIGTERM
-  and SIGINT);
+* :meth:`McapLogger.close` drains the queue (for at most ``drain_timeout`` seconds; what
+  it could not write is counted by topic), writes a ``/log`` ``closed`` record with every
+  count (written, dropped, dropped at close, refusals suppressed, the writer's time per
+  phase) and then the summary and footer (the daemon calls it on SIGTERM and SIGINT);
 * a write that fails (disk full, file-size limit, I/O error) never kills the thread: the
   file is abandoned as it is (readable up to its last whole chunk), :attr:`~McapLogger.failure`
   says why, and records from then on are counted as ``lost`` (the daemon faults on it:
@@ -24,15 +35,18 @@ silent). The writer thread owns the file:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-import queue
 import threading
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from shovel.daemon.jsonio import encode
 
 #: JSON Schemas of the topics (draft 2020-12; Foxglove uses them to type the fields)
 _NUM = {"type": ["number", "null"]}
@@ -69,12 +83,16 @@ SCHEMAS: dict[str, dict] = {
     },
     "/goal": {
         "title": "shovel.Goal",
-        "description": "A goal request and the daemon's answer; later its progress.",
+        "description": "A goal or field request and the daemon's answer; later its progress. "
+                       "A refused request is a digest of what came in (request: bytes, "
+                       "sha256, head), at most [log] refused_per_s a second.",
         "type": "object",
         "properties": {
             "id": {"type": ["integer", "null"]}, "event": {"type": "string"},
             "request": {}, "accepted": {"type": "boolean"}, "reason": {"type": "string"},
             "target": _VEC, "start": _VEC,
+            "suppressed": {"type": "object", "description": "refusals not logged since "
+                           "the last one logged (over the rate): requests, bytes"},
         },
     },
     "/plan": {
@@ -111,28 +129,81 @@ SCHEMAS: dict[str, dict] = {
     },
     "/log": {
         "title": "shovel.LogEvent",
-        "description": "The logger's own events: start, rotation, dropped records.",
+        "description": "The daemon's and the logger's own events: start, rotation, dropped "
+                       "records (by topic), and at the end 'closed' with every count.",
         "type": "object",
         "properties": {"event": {"type": "string"}, "dropped": {"type": "integer"},
-                       "total_dropped": {"type": "integer"}},
+                       "total_dropped": {"type": "integer"}, "topics": _AXES,
+                       "written": {"type": "integer"}, "dropped_at_close": {"type": "integer"},
+                       "refused": {"type": "object"}, "writer_s": _AXES,
+                       "max_lag_s": {"type": "number"}},
     },
 }
 TOPICS = tuple(SCHEMAS)
+#: the loop's and the logger's own topics; any other (a request's: ``/goal``, ``/plan``, ...)
+#: may fill at most :data:`REQUEST_SHARE` of the queue, so requests never crowd out a cycle
+LOOP_TOPICS = frozenset({"/state", "/command", "/timing", "/fault", "/log"})
+REQUEST_SHARE = 0.5
+#: bytes of a refused request quoted in its digest
+HEAD_BYTES = 64
+#: longest reason kept in a refusal's record (the validators' reasons are far shorter)
+MAX_REASON = 400
 
 _STOP = object()
 _FLUSH = object()
 _REOPEN = object()
 
 
+def request_digest(payload: bytes | int, head: int = HEAD_BYTES) -> dict:
+    """What a refused request is logged as: its size, SHA-256 and first ``head`` bytes (as
+    text; bytes that are not UTF-8 as ``\\xNN``). Hashing 256 kB takes ~0.2 ms, outside
+    the interpreter lock. A size alone (an oversized payload that was never copied) gives
+    just the size."""
+    if isinstance(payload, int):
+        return {"bytes": payload, "sha256": None, "head": None}
+    return {"bytes": len(payload), "sha256": hashlib.sha256(payload).hexdigest(),
+            "head": payload[:head].decode("utf-8", "backslashreplace")}
+
+
+class RateLimit:
+    """A token bucket: at most ``burst`` events at once, ``rate`` a second on average."""
+
+    def __init__(self, rate: float, burst: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = float(rate), float(burst), clock
+        self._tokens = self.burst
+        self._t = clock()
+
+    def allow(self) -> bool:
+        now = self.clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+        self._t = now
+        if self._tokens >= 1.0:
+            self._tokens -= 1.0
+            return True
+        return False
+
+
 @dataclass
 class LoggerStats:
     queued: int = 0
     written: int = 0
-    dropped: int = 0
+    dropped: int = 0               # refused by the full queue (reported on /log)
+    dropped_topics: dict[str, int] = field(default_factory=dict)
+    dropped_at_close: int = 0      # still queued when the drain at close ran out of time
+    dropped_at_close_topics: dict[str, int] = field(default_factory=dict)
     files: int = 0
     chunks_flushed: int = 0
     lost: int = 0          # records that are not readable in the file after a write
     #                        failure (counted by reading the abandoned file back)
+    refused_logged: int = 0        # refused requests logged as digests
+    refused_suppressed: int = 0    # ... and not logged, over the rate
+    refused_suppressed_bytes: int = 0
+    max_lag: float = 0.0           # the longest a record waited in the queue, s
+    writer_s: dict[str, float] = field(
+        default_factory=lambda: {"add": 0.0, "chunk": 0.0, "fsync": 0.0})
+    #                        the writer thread's time: adding records to the open chunk,
+    #                        closing chunks (compression, write), fsync
 
 
 def log_file_name(rig: str, started: float, part: int) -> str:
@@ -151,13 +222,15 @@ class McapLogger:
         Folder for the files (created if missing).
     rig
         The rig name, part of the file name and the file's metadata.
-    queue_size
-        Records the queue holds before :meth:`log` starts dropping.
+    queue_bytes
+        Bytes of encoded records the queue holds before :meth:`log` starts dropping
+        (requests' topics: :data:`REQUEST_SHARE` of it).
     chunk_size
         Uncompressed bytes after which a chunk is closed (the mcap Writer's ``chunk_size``).
     flush_interval
         Longest time a record waits in an open chunk before the chunk is written out and
-        the file flushed to the OS: what a killed process can lose, in seconds.
+        the file flushed to the OS: what a killed process can lose, in seconds (plus
+        :attr:`lag`).
     fsync_interval
         How often the file is also ``fsync``-ed to the disk (power loss), seconds; 0 = never.
     rotate_bytes
@@ -166,52 +239,144 @@ class McapLogger:
         ``"zstd"``, ``"lz4"`` or ``"none"``, per chunk.
     metadata
         Written once at the start of each file (e.g. the rig configuration).
+    max_lag
+        Seconds the writer may fall behind (:attr:`lag`) before :attr:`failure` says so
+        (the daemon faults on it); 0 = no limit.
+    refused_per_s
+        Refused requests logged a second, on average (:meth:`log_request`); the burst is
+        five times that (at least one).
+    drain_timeout
+        Seconds :meth:`close` spends writing what is still queued; the rest is counted.
     """
 
-    def __init__(self, log_dir: str | Path, rig: str = "rt100", *, queue_size: int = 8192,
-                 chunk_size: int = 64 * 1024, flush_interval: float = 0.25,
-                 fsync_interval: float = 2.0, rotate_bytes: int = 512 * 1024 * 1024,
-                 compression: str = "zstd", metadata: dict[str, str] | None = None) -> None:
+    def __init__(self, log_dir: str | Path, rig: str = "rt100", *,
+                 queue_bytes: int = 8 * 1024 * 1024, chunk_size: int = 64 * 1024,
+                 flush_interval: float = 0.25, fsync_interval: float = 2.0,
+                 rotate_bytes: int = 512 * 1024 * 1024, compression: str = "zstd",
+                 metadata: dict[str, str] | None = None, max_lag: float = 1.0,
+                 refused_per_s: float = 2.0, drain_timeout: float = 5.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.log_dir = Path(log_dir)
         self.rig = rig
+        self.queue_bytes = int(queue_bytes)
         self.chunk_size = int(chunk_size)
         self.flush_interval = float(flush_interval)
         self.fsync_interval = float(fsync_interval)
         self.rotate_bytes = int(rotate_bytes)
         self.compression = compression
         self.metadata = dict(metadata or {})
+        self.max_lag = float(max_lag)
+        self.drain_timeout = float(drain_timeout)
+        self.clock = clock
         self.stats = LoggerStats()
         self.paths: list[Path] = []
         self.error: BaseException | None = None
         self._write_error: OSError | None = None
         self._pending = 0      # records written since the last successful flush
         self._in_file = 0      # records written to the current file
-        self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
+        self._cond = threading.Condition(threading.Lock())
+        self._items: deque = deque()    # (topic, log time ns, data, enqueued at)
+        self._bytes = 0                 # of the records in _items
+        self._request_bytes = 0         # ... of requests' topics
+        self._request_limit = int(self.queue_bytes * REQUEST_SHARE)
+        self._refusals = RateLimit(refused_per_s, max(1.0, 5 * refused_per_s), clock)
+        self._refusal_lock = threading.Lock()
+        self._suppressed = [0, 0]       # refusals (and bytes) since the last one logged
+        self._drain_deadline: float | None = None
         self._thread: threading.Thread | None = None
         self._started = time.time()
-        self._drops_reported = 0
+        self._drops_reported: dict[str, int] = {}
         self._writer = None
         self._stream = None
         self._channels: dict[str, int] = {}
         self._closed = False
 
     # -- the loop's side -------------------------------------------------------------
-    def log(self, topic: str, message: dict | bytes | str, log_time_ns: int | None = None) -> bool:
+    def log(self, topic: str, message: dict | bytes | str,
+            log_time_ns: int | None = None) -> bool:
         """Queue one record; never blocks. Returns False (and counts it) if dropped.
 
-        ``message`` is a JSON-able dict or already-encoded JSON; a dict is encoded on
-        the writer thread, so the caller must not mutate it afterwards.
+        ``message`` is a JSON-able object (encoded here, on the caller's thread) or
+        already-encoded JSON.
         """
         if topic not in SCHEMAS:
             raise KeyError(f"unknown log topic {topic!r}")
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        try:
-            self._queue.put_nowait((topic, t, message))
-        except queue.Full:
-            self.stats.dropped += 1
-            return False
-        self.stats.queued += 1
+        if isinstance(message, bytes):
+            data = message
+        elif isinstance(message, str):
+            data = message.encode()
+        elif isinstance(message, (bytearray, memoryview)):
+            data = bytes(message)
+        else:
+            data = encode(message)
+        return self._put(topic, t, data)
+
+    def log_request(self, topic: str, record: dict, payload: bytes | int | None) -> bool:
+        """A request's record (``/goal``): whole if it was accepted; if not, its
+        ``request`` is the digest of ``payload`` (the request as it came in, or only its
+        size; :func:`request_digest`), and at most ``refused_per_s`` refusals a second are
+        logged. One over the rate is counted (requests and bytes); the next logged
+        refusal carries the counts since the last (``suppressed``), and the closing
+        ``/log`` record the totals."""
+        if record.get("accepted") is True:
+            return self.log(topic, record)
+        size = payload if isinstance(payload, int) else len(payload) if payload else 0
+        with self._refusal_lock:
+            if not self._refusals.allow():
+                self.stats.refused_suppressed += 1
+                self.stats.refused_suppressed_bytes += size
+                self._suppressed[0] += 1
+                self._suppressed[1] += size
+                return False
+            (n, nbytes), self._suppressed = self._suppressed, [0, 0]
+            self.stats.refused_logged += 1
+        rec = dict(record)
+        if payload is not None:
+            rec["request"] = request_digest(payload)
+        elif "request" in rec:
+            rec["request"] = request_digest(encode(rec["request"]))
+        reason = rec.get("reason")
+        if isinstance(reason, str) and len(reason) > MAX_REASON:
+            rec["reason"] = reason[:MAX_REASON] + f"... ({len(reason)} characters)"
+        if n:
+            rec["suppressed"] = {"requests": n, "bytes": nbytes}
+        return self.log(topic, rec)
+
+    def _put(self, topic: str, t: int, data: bytes) -> bool:
+        n = len(data)
+        request = topic not in LOOP_TOPICS
+        with self._cond:
+            if self._closed:
+                self.stats.dropped_at_close += 1
+                _count(self.stats.dropped_at_close_topics, topic)
+                return False
+            if self._bytes + n > self.queue_bytes or \
+                    (request and self._request_bytes + n > self._request_limit):
+                self.stats.dropped += 1
+                _count(self.stats.dropped_topics, topic)
+                return False
+            self._bytes += n
+            if request:
+                self._request_bytes += n
+            self._items.append((topic, t, data, self.clock()))
+            self.stats.queued += 1
+            self._cond.notify()
         return True
+
+    @property
+    def lag(self) -> float:
+        """Seconds the oldest queued record has waited (0 with the queue empty): how far
+        the writer is behind. A killed daemon loses at most this plus ``flush_interval``."""
+        try:
+            t_enq = self._items[0][3]
+        except IndexError:
+            return 0.0
+        return max(0.0, self.clock() - t_enq)
+
+    @property
+    def queued_bytes(self) -> int:
+        return self._bytes
 
     @property
     def alive(self) -> bool:
@@ -220,19 +385,24 @@ class McapLogger:
 
     @property
     def failure(self) -> str | None:
-        """Why the log is not being written (None while it is)."""
+        """Why the log is not being written, or not in time (None while it is)."""
         e = self._write_error
         if e is None:
+            lag = self.lag
+            if 0 < self.max_lag < lag:
+                return (f"the log writer is {lag:.2f} s behind (limit [log] max_lag "
+                        f"{self.max_lag:g} s), {self._bytes} bytes queued")
             return None
         what = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
         return f"cannot write the log {self.path}: {what}; {self.stats.lost} records lost"
 
     def reopen(self, timeout: float = 5.0) -> bool:
-        """After a failure: start a new part file; True if the log is written again."""
+        """After a failure: start a new part file; True if the log is written again (in
+        time: a writer that is only behind is not waited for)."""
         if self._write_error is None:
-            return True
+            return self.failure is None
         done = threading.Event()
-        self._queue.put((_REOPEN, 0, done))
+        self._put_control(_REOPEN, done)
         done.wait(timeout)
         return self._write_error is None
 
@@ -253,18 +423,24 @@ class McapLogger:
     def flush(self, timeout: float = 5.0) -> None:
         """Write out everything queued so far (for tests and readers); waits for it."""
         done = threading.Event()
-        self._queue.put((_FLUSH, 0, done))
+        self._put_control(_FLUSH, done)
         done.wait(timeout)
 
     def close(self, timeout: float = 10.0) -> None:
-        """Write what is queued, the summary and the footer; idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+        """Write what is queued (for at most ``drain_timeout`` s; the rest is counted),
+        the closing ``/log`` record, the summary and the footer; idempotent."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
         if self._thread is not None and self._thread.is_alive():
-            self._queue.put((_STOP, 0, None))
+            self._drain_deadline = self.clock() + min(self.drain_timeout, timeout)
+            self._put_control(_STOP, None)
             self._thread.join(timeout)
-        if self._writer is not None:  # thread never started, or died: finish here
+            # a writer stuck in a write past the timeout keeps the file: finishing it
+            # here as well would interleave two writers; the file stays readable (and
+            # `shovel log recover` indexes it)
+        elif self._thread is None and self._writer is not None:  # never started
             self._finish_file()
 
     def __enter__(self) -> McapLogger:
@@ -275,6 +451,26 @@ class McapLogger:
         self.close()
 
     # -- the writer thread -------------------------------------------------------------
+    def _put_control(self, what: object, arg: Any) -> None:
+        with self._cond:
+            self._items.append((what, 0, arg, self.clock()))
+            self._cond.notify()
+
+    def _take(self, timeout: float | None) -> tuple | None:
+        with self._cond:
+            if not self._items and timeout != 0:
+                self._cond.wait(timeout)
+            if not self._items:
+                return None
+            item = self._items.popleft()
+            topic = item[0]
+            if isinstance(topic, str):
+                n = len(item[2])
+                self._bytes -= n
+                if topic not in LOOP_TOPICS:
+                    self._request_bytes -= n
+            return item
+
     def _open_file(self) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -298,7 +494,7 @@ class McapLogger:
         self.paths.append(path)
         self.stats.files += 1
         self._in_file = 0
-        self._last_flush = time.monotonic()
+        self._last_flush = self.clock()
         self._last_fsync = self._last_flush
         self._dirty = False
 
@@ -314,66 +510,95 @@ class McapLogger:
             self._writer = None
             self._stream = None
 
-    def _write(self, topic: str, t: int, message: Any) -> None:
-        if isinstance(message, dict):
-            from shovel.daemon.jsonio import dumps
-
-            data = dumps(message).encode()
-        elif isinstance(message, str):
-            data = message.encode()
-        else:
-            data = bytes(message)
+    def _write(self, topic: str, t: int, data: bytes) -> None:
+        t0 = time.perf_counter()
         self._writer.add_message(channel_id=self._channels[topic], log_time=t, data=data,
                                  publish_time=t)
+        self.stats.writer_s["add"] += time.perf_counter() - t0
         self.stats.written += 1
         self._pending += 1
         self._in_file += 1
         self._dirty = True
 
+    def _event(self, record: dict) -> None:
+        self._write("/log", time.time_ns(), encode(record))
+
     def _report_drops(self) -> None:
-        total = self.stats.dropped
-        if total > self._drops_reported:
-            self._write("/log", time.time_ns(),
-                        {"event": "dropped", "dropped": total - self._drops_reported,
-                         "total_dropped": total})
-            self._drops_reported = total
+        with self._cond:
+            total = self.stats.dropped
+            if total == sum(self._drops_reported.values()):
+                return
+            topics = dict(self.stats.dropped_topics)
+        since = {k: v - self._drops_reported.get(k, 0) for k, v in topics.items()
+                 if v > self._drops_reported.get(k, 0)}
+        self._event({"event": "dropped", "dropped": sum(since.values()),
+                     "total_dropped": sum(topics.values()), "topics": since})
+        self._drops_reported = topics
+
+    def _close_record(self) -> None:
+        """The last record of a run: what was written, and everything that was not."""
+        self._report_drops()
+        st = self.stats
+        with self._cond:
+            at_close = dict(st.dropped_at_close_topics)
+        self._event({"event": "closed", "written": st.written, "dropped": st.dropped,
+                     "topics": dict(st.dropped_topics),
+                     "dropped_at_close": st.dropped_at_close,
+                     "dropped_at_close_topics": at_close, "lost": st.lost,
+                     "refused": {"logged": st.refused_logged,
+                                 "suppressed": st.refused_suppressed,
+                                 "suppressed_bytes": st.refused_suppressed_bytes},
+                     "writer_s": dict(st.writer_s), "max_lag_s": st.max_lag})
 
     def _flush_file(self, fsync: bool = False) -> None:
+        t0 = time.perf_counter()
         self._writer.flush()  # closes the open chunk, writes it and its message index
+        t1 = time.perf_counter()
+        self.stats.writer_s["chunk"] += t1 - t0
         self.stats.chunks_flushed += 1
         self._pending = 0
-        now = time.monotonic()
+        now = self.clock()
         self._last_flush = now
         self._dirty = False
         if fsync or (self.fsync_interval > 0 and now - self._last_fsync >= self.fsync_interval):
             os.fsync(self._stream.fileno())
+            self.stats.writer_s["fsync"] += time.perf_counter() - t1
             self._last_fsync = now
 
     def _run(self) -> None:
         try:
             while True:
-                wait = max(0.0, self._last_flush + self.flush_interval - time.monotonic())
-                try:
-                    topic, t, message = self._queue.get(
-                        timeout=wait if self._dirty and self._writer is not None else None)
-                except queue.Empty:
+                wait = None
+                if self._dirty and self._writer is not None:
+                    wait = max(0.0, self._last_flush + self.flush_interval - self.clock())
+                item = self._take(wait)
+                if item is None:
                     self._guarded(self._idle_flush)
                     continue
+                topic, t, data, t_enq = item
                 if topic is _STOP:
-                    self._guarded(self._report_drops)
+                    self._guarded(self._close_record)
                     break
                 if topic is _FLUSH:
                     self._guarded(self._flush_all)
-                    message.set()
+                    data.set()
                     continue
                 if topic is _REOPEN:
                     self._reopen()
-                    message.set()
+                    data.set()
+                    continue
+                now = self.clock()
+                if now - t_enq > self.stats.max_lag:
+                    self.stats.max_lag = now - t_enq
+                if self._drain_deadline is not None and now > self._drain_deadline:
+                    with self._cond:  # out of time at close: count what is left
+                        self.stats.dropped_at_close += 1
+                        _count(self.stats.dropped_at_close_topics, topic)
                     continue
                 if self._writer is None:  # the file failed: count, do not write
                     self.stats.lost += 1
                     continue
-                self._guarded(self._record, topic, t, message)
+                self._guarded(self._record, topic, t, data)
         except BaseException as e:  # the loop watches .alive; the error is kept for it
             self.error = e
         finally:
@@ -388,20 +613,19 @@ class McapLogger:
         except OSError as e:
             self._abandon(e)
 
-    def _record(self, topic: str, t: int, message: Any) -> None:
+    def _record(self, topic: str, t: int, data: bytes) -> None:
         try:
-            self._write(topic, t, message)
+            self._write(topic, t, data)
         except OSError:
             self.stats.lost += 1  # not among the pending ones
             raise
         self._report_drops()
-        if time.monotonic() - self._last_flush >= self.flush_interval:
+        if self.clock() - self._last_flush >= self.flush_interval:
             self._flush_file()
         if self._stream.tell() >= self.rotate_bytes:
             self._finish_file()
             self._open_file()
-            self._write("/log", time.time_ns(),
-                        {"event": "rotated", "part": len(self.paths) - 1})
+            self._event({"event": "rotated", "part": len(self.paths) - 1})
 
     def _idle_flush(self) -> None:
         self._report_drops()
@@ -431,8 +655,7 @@ class McapLogger:
             return
         try:
             self._open_file()
-            self._write("/log", time.time_ns(),
-                        {"event": "reopened", "part": len(self.paths) - 1,
+            self._event({"event": "reopened", "part": len(self.paths) - 1,
                          "lost": self.stats.lost, "error": str(self._write_error)})
             self._flush_file(fsync=True)
         except OSError as e:
@@ -442,6 +665,10 @@ class McapLogger:
                 self._write_error = e
             return
         self._write_error = None
+
+
+def _count(counts: dict[str, int], key: str) -> None:
+    counts[key] = counts.get(key, 0) + 1
 
 
 @dataclass

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from shovel.daemon.jsonio import encode as _encode
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode, Verdict
 from shovel.daemon.requests import serve_requests
 
@@ -167,17 +168,6 @@ def _update_times(step: Any, update_ms: float) -> dict[str, float]:
     return {"estimate": est, "reference": max(0.0, update_ms - est - sol), "solve": sol}
 
 
-def _encode(obj: Any) -> bytes:
-    import json
-
-    try:
-        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
-    except (TypeError, ValueError):
-        from shovel.daemon.jsonio import dumps
-
-        return dumps(obj).encode()
-
-
 def _ms(seconds: float) -> float:
     return seconds * 1000.0
 
@@ -225,6 +215,8 @@ class ControlLoop:
     log_failure, reopen_log
         ``() -> reason | None``: why the log is not being written (a fault: the rig does
         not move unrecorded); ``() -> bool``: start a new log file (``reset`` calls it).
+    log_lag
+        ``() -> seconds`` the log writer is behind, published in the state (``log_lag_ms``).
     max_fallback_cycles
         Consecutive cycles the controller may run on its fallback (the solver failed; it
         brakes along its last good input sequence) before that is a ``solver_failed``
@@ -243,7 +235,8 @@ class ControlLoop:
                  max_overrun_streak: int = 10,
                  log_failure: Callable[[], str | None] | None = None,
                  reopen_log: Callable[[], bool] | None = None,
-                 max_fallback_cycles: int = 10, progress_timeout: float = 10.0) -> None:
+                 max_fallback_cycles: int = 10, progress_timeout: float = 10.0,
+                 log_lag: Callable[[], float] | None = None) -> None:
         self.cfg = cfg
         self.step = float(cfg.step)
         self.driver = driver
@@ -256,6 +249,7 @@ class ControlLoop:
         self.healthy_check = healthy
         self.log_failure = log_failure
         self.reopen_log = reopen_log
+        self.log_lag = log_lag
         self.clock = clock
         self.status_interval = status_interval
         self.max_overrun_streak = max_overrun_streak
@@ -582,7 +576,8 @@ class ControlLoop:
                 "status": getattr(step, "status", self.lifecycle.action.value),
                 "goal": dict(self.goal) if self.goal is not None else None,
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,
-                "faults": self.faults, "fault": self.lifecycle.fault_kind}
+                "faults": self.faults, "fault": self.lifecycle.fault_kind,
+                "log_lag_ms": _ms(self.log_lag()) if self.log_lag is not None else None}
 
     def healthy(self) -> bool:
         if self._overrun_streak >= self.max_overrun_streak:

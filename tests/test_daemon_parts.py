@@ -46,7 +46,7 @@ def test_logger_writes_every_record_with_json_schemas(tmp_path):
     with path.open("rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
-        assert summary.statistics.message_count == 1000
+        assert summary.statistics.message_count == 1000 + 1   # and the closing /log record
         topics = {c.topic: c for c in summary.channels.values()}
         assert set(topics) == set(SCHEMAS)
         for ch in topics.values():
@@ -61,7 +61,7 @@ def test_logger_writes_every_record_with_json_schemas(tmp_path):
 
 
 def test_logger_never_blocks_and_reports_drops(tmp_path):
-    log = McapLogger(tmp_path, queue_size=4)
+    log = McapLogger(tmp_path, queue_bytes=4 * 400)
     log.start()
     # the writer thread is busy with the first records; a flood overflows the tiny queue
     results = [log.log("/state", state(i)) for i in range(2000)]
@@ -74,6 +74,10 @@ def test_logger_never_blocks_and_reports_drops(tmp_path):
     assert len(states) == 2000 - dropped
     assert reports and reports[-1]["total_dropped"] == dropped
     assert sum(r["dropped"] for r in reports) == dropped
+    assert sum(r["topics"]["/state"] for r in reports) == dropped
+    closed = msgs[-1].data                   # the last record says it all
+    assert closed["event"] == "closed" and closed["dropped"] == dropped
+    assert closed["written"] == len(msgs) - 1 and closed["dropped_at_close"] == 0
 
 
 def test_logger_flushes_small_chunks_while_running(tmp_path):
