@@ -17,6 +17,14 @@ rate, and whether the log holds every cycle the loop ran. Not part of the test s
     python bench/soak.py                  # 30 minutes
     python bench/soak.py --minutes 5      # shorter
     python bench/soak.py --no-hog --json  # without the hog; JSON on stdout
+
+Scenarios of the log and the bus under pressure (docs/reliability.md, "The log and the bus
+under pressure"), each printing its own table:
+
+    python bench/soak.py --scenario flood            # refused 250 kB goals at 20/s, 150 s
+    python bench/soak.py --scenario flood --kill     # ... and SIGKILL at the end
+    python bench/soak.py --scenario fanout           # the state put with 0, 50, 300 sessions
+    python bench/soak.py --scenario writer           # where the MCAP writer's time goes
 """
 
 from __future__ import annotations
@@ -250,6 +258,228 @@ def soak(minutes: float, hog: bool, seed: int, memory_every: float, goal_timeout
     }
 
 
+# -- the log and the bus under pressure --------------------------------------------------------
+
+def refused_goal(seed: int = 1, n: int = 12_500) -> bytes:
+    """A goal that decodes and is refused (an unknown key holding 250 kB of random numbers):
+    costly to encode whole and incompressible, the worst case for the log."""
+    rng = np.random.default_rng(seed)
+    return json.dumps({"target": [1.0, 2.0], "pad": rng.random(n).tolist()}).encode()
+
+
+def flood(seconds: float, rate: float, kill: bool, hog: bool, tmp: Path) -> dict:
+    """Refused goals at ``rate`` a second for ``seconds`` against the daemon; then SIGTERM
+    (or SIGKILL) and the log read back."""
+    import re
+    import signal
+
+    payload = refused_goal()
+    cfg_path = bench_config(tmp, None)
+    log_dir = tmp / "logs"
+    hog_proc = subprocess.Popen([sys.executable, "-c", HOG % ((os.cpu_count() or 1) - 1)]) \
+        if hog else None
+    replies: dict[str, int] = {}
+    lock = threading.Lock()
+    seen: dict = {"last": None, "max_lag_ms": 0.0, "first": None}
+
+    def on_reply(reply) -> None:
+        if reply.ok is None:
+            return
+        r = json.loads(reply.ok.payload.to_bytes())
+        with lock:
+            k = "accepted" if r.get("accepted") else str(r.get("error"))
+            replies[k] = replies.get(k, 0) + 1
+
+    def on_state(st: dict) -> None:
+        with lock:
+            seen["first"] = seen["first"] or st
+            seen["last"] = st
+            seen["max_lag_ms"] = max(seen["max_lag_ms"], st.get("log_lag_ms") or 0.0)
+
+    memory: list[float] = []
+    try:
+        d = DaemonProcess(log_dir, config=cfg_path).start()
+        with d.client() as c:
+            c.subscribe("state", on_state)
+            time.sleep(2.0)
+            memory.append(rss_mb(d.proc.pid))
+            t0 = time.monotonic()
+            sent = 0
+            next_mem = t0 + 1.0
+            while time.monotonic() < t0 + seconds:
+                wait = t0 + sent / rate - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                c.session.get(c.keys.goal, on_reply, payload=payload, timeout=10)
+                sent += 1
+                if time.monotonic() >= next_mem:
+                    memory.append(rss_mb(d.proc.pid))
+                    next_mem += 1.0
+            time.sleep(0.3)
+            with lock:
+                last = dict(seen["last"])
+                first = dict(seen["first"])
+            memory.append(rss_mb(d.proc.pid))
+            if kill:
+                d.signal(signal.SIGKILL)
+                code = d.wait(20)
+            else:
+                code = d.terminate(60)
+    finally:
+        if hog_proc is not None:
+            hog_proc.kill()
+            hog_proc.wait()
+    files = sorted(log_dir.glob("*.mcap"), key=lambda p: (len(p.name), p.name))
+    msgs, finalized = [], True
+    for p in files:
+        log = read_log(p, {"/state", "/goal", "/log"})
+        finalized &= log.finalized
+        msgs += log.messages
+    cycles = [m.data["cycle"] for m in msgs if m.topic == "/state"]
+    refused = [m for m in msgs if m.topic == "/goal" and m.data.get("event") == "rejected"]
+    closed = next((m.data for m in reversed(msgs)
+                   if m.topic == "/log" and m.data.get("event") == "closed"), None)
+    ran = re.search(r"cycles=(\d+)", d.stderr().split("stopping", 1)[-1])
+    size = sum(p.stat().st_size for p in files)
+    step = load_config(cfg_path).step
+    return {
+        "seconds": seconds, "rate": rate, "kill": kill, "hog": hog, "exit_code": code,
+        "payload_bytes": len(payload), "sent": sent, "replies": replies,
+        "refused_logged": len(refused),
+        "refused_record_bytes_max": max((len(json.dumps(m.data)) for m in refused), default=0),
+        "closed": closed, "finalized": finalized, "log_bytes": size,
+        "log_kb_per_s": size / 1024 / (len(cycles) * step) if cycles else float("nan"),
+        "rss_mb": (memory[0], max(memory), memory[-1]),
+        "overruns": last["overruns"] - first["overruns"],
+        "missed": last["missed"] - first["missed"],
+        "max_log_lag_ms": seen["max_lag_ms"],
+        "cycles_logged": len(cycles),
+        "gaps": sum(b != a + 1 for a, b in zip(cycles, cycles[1:], strict=False)),
+        "cycles_run": int(ran.group(1)) if ran and not kill else last["cycle"] + 1,
+        "lost_at_kill_s": (last["cycle"] - cycles[-1]) * step if kill and cycles else None,
+    }
+
+
+def print_flood(r: dict) -> None:
+    c = r["closed"] or {}
+    rows = [
+        ("machine", r["machine"]),
+        ("flood", f"{r['sent']} refused goals of {r['payload_bytes'] / 1024:.0f} kB at "
+                  f"{r['rate']:g}/s for {r['seconds']:g} s, CPU hog {'on' if r['hog'] else 'off'}"
+                  f", then {'SIGKILL' if r['kill'] else 'SIGTERM'}"),
+        ("replies", json.dumps(r["replies"])),
+        ("refusals logged (largest record) / suppressed (bytes)",
+         f"{r['refused_logged']} ({r['refused_record_bytes_max']} B) / "
+         + (f"{c['refused']['suppressed']} ({c['refused']['suppressed_bytes'] / 2**20:.0f} MiB)"
+            if c else "-")),
+        ("log size, rate", f"{r['log_bytes'] / 2**20:.2f} MiB, {r['log_kb_per_s']:.1f} kB/s"),
+        ("resident memory before / max / after (MiB)",
+         " / ".join(f"{m:.0f}" for m in r["rss_mb"])),
+        ("overruns / missed slots during the flood", f"{r['overruns']} / {r['missed']}"),
+        ("writer lag, max (state log_lag_ms; closing record)",
+         f"{r['max_log_lag_ms']:.1f} ms; " + (f"{1e3 * c['max_lag_s']:.1f} ms" if c else "-")),
+        ("cycles logged / run (gaps), finalized",
+         f"{r['cycles_logged']} / {r['cycles_run']} ({r['gaps']}), {r['finalized']}"),
+        ("dropped: queue full / at close", f"{c.get('dropped', '-')} / "
+                                           f"{c.get('dropped_at_close', '-')}"),
+        ("writer time: add / chunk / fsync (s)",
+         " / ".join(f"{v:.2f}" for v in c["writer_s"].values()) if c else "-"),
+    ]
+    if r["kill"]:
+        rows.append(("lost at SIGKILL (last cycle seen - last logged)",
+                     f"{r['lost_at_kill_s']:.3f} s"))
+    print("| figure | value |\n|---|---|")
+    for k, v in rows:
+        print(f"| {k} | {v} |")
+
+
+def writer_profile(cycles: int, tmp: Path) -> dict:
+    """Where the MCAP writer's time goes, per cycle of the daemon's records (a /state as the
+    loop encodes it, a /command, a /timing), in-process: the encoding the old writer did
+    on its thread (``jsonio.dumps``, pure Python over every element, then ``json``) against
+    the encoding now done by the caller (``jsonio.encode``), then the writer's phases."""
+    from shovel.daemon.jsonio import dumps, encode
+    from shovel.daemon.logger import McapLogger
+
+    state = {"t": 1234.5, "cycle": 1, "mode": "moving", "plane": [4.5, 30.25],
+             "axes": {"shoulder": 1234, "z": -4567, "elbow": 12, "wrist": 0, "grip": 7},
+             "reference": [[4.5 + 0.01 * k, 30.25 - 0.02 * k] for k in range(5)],
+             "inputs": {"shoulder": 0.31, "z": -0.12, "elbow": 0.0, "wrist": 0.0, "grip": 0.0},
+             "timing": {k: 0.123 for k in ("read", "requests", "estimate", "reference", "solve",
+                                           "write", "lateness", "publish", "log", "compute")},
+             "overruns": 0, "missed": 0, "status": "solved",
+             "goal": {"id": 3, "status": "moving", "target": [6.0, 5.0]}, "hold": None,
+             "faults": 0, "fault": None, "log_lag_ms": 0.1}
+    command = {"t": 1234.5, "cycle": 1, "inputs": state["inputs"], "status": "solved",
+               "fallback": False, "slack_active": False, "written": True}
+    timing = {"t": 1234.5, "cycle": 1, "dt": 0.03, "lateness_ms": 0.05, "compute_ms": 2.1,
+              "phases": state["timing"], "overruns": 0, "missed": 0}
+    recs = (state, command, timing)
+
+    def per_cycle_us(fn, n: int = 3000) -> float:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            for r in recs:
+                fn(r)
+        return (time.perf_counter() - t0) / n * 1e6
+
+    old_encode = per_cycle_us(lambda r: dumps(r).encode())
+    new_encode = per_cycle_us(encode)
+    log = McapLogger(tmp / "writer", flush_interval=0.25)
+    data = [encode(r) for r in recs]
+    for _ in range(cycles):     # queued first, then written as fast as the writer goes
+        log.log("/state", data[0])
+        log.log("/command", data[1])
+        log.log("/timing", data[2])
+    t0 = time.perf_counter()
+    log.start()
+    log.flush(timeout=300)
+    wall = time.perf_counter() - t0
+    log.close()
+    w = log.stats.writer_s
+    return {"cycles": cycles, "encode_old_us": old_encode, "encode_new_us": new_encode,
+            "writer_us": {k: v / cycles * 1e6 for k, v in w.items()},
+            "writer_wall_us": wall / cycles * 1e6,
+            "file_bytes_per_cycle": log.path.stat().st_size / cycles}
+
+
+def print_writer(r: dict) -> None:
+    w = r["writer_us"]
+    other = r["writer_wall_us"] - sum(w.values())
+    rows = [
+        ("machine", r["machine"]),
+        ("encode a cycle's 3 records: old (jsonio.dumps on the writer) / now (jsonio.encode "
+         "by the caller)", f"{r['encode_old_us']:.1f} / {r['encode_new_us']:.1f} us"),
+        ("writer per cycle: mcap add_message / chunk close (zstd, write) / fsync / the rest "
+         "(queue, bookkeeping)",
+         f"{w['add']:.1f} / {w['chunk']:.1f} / {w['fsync']:.1f} / {other:.1f} us"),
+        ("writer per cycle, wall", f"{r['writer_wall_us']:.1f} us "
+                                   f"({r['writer_wall_us'] / 30000 * 100:.2f} % of a 30 ms cycle)"),
+        ("file per cycle", f"{r['file_bytes_per_cycle']:.0f} B"),
+    ]
+    print(f"| figure ({r['cycles']} cycles) | value |\n|---|---|")
+    for k, v in rows:
+        print(f"| {k} | {v} |")
+
+
+def pressure(args: argparse.Namespace) -> int:
+    machine = f"{os.cpu_count()} CPUs, {cpu_model()}; Python {platform.python_version()}; " \
+              f"load {os.getloadavg()[0]:.2f} at the start"
+    with tempfile.TemporaryDirectory(prefix="shovel-soak-") as tmp:
+        if args.scenario == "flood":
+            r = flood(args.seconds, args.rate, args.kill, args.hog, Path(tmp))
+        elif args.scenario == "writer":
+            r = writer_profile(30_000, Path(tmp))
+        else:
+            r = fanout(args.sessions, Path(tmp))
+    r["machine"] = machine + f", {os.getloadavg()[0]:.2f} at the end"
+    if args.json:
+        print(json.dumps(r))
+    else:
+        {"flood": print_flood, "writer": print_writer, "fanout": print_fanout}[args.scenario](r)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=30.0, help="duration (default 30)")
@@ -261,7 +491,19 @@ def main() -> int:
                     help="a goal not reached in S seconds counts as timed out (default 180)")
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     ap.add_argument("--keep", metavar="DIR", help="keep the rig file and the MCAP log in DIR")
+    ap.add_argument("--scenario", choices=("goals", "flood", "fanout", "writer"),
+                    default="goals", help="goals: the soak (default); flood: refused goals; "
+                    "fanout: the state put against subscriber sessions; writer: the logger")
+    ap.add_argument("--seconds", type=float, default=150.0,
+                    help="flood: how long (default 150)")
+    ap.add_argument("--rate", type=float, default=20.0, help="flood: goals a second (20)")
+    ap.add_argument("--kill", action="store_true", help="flood: end with SIGKILL")
+    ap.add_argument("--hog", action="store_true", help="flood: with the CPU hog")
+    ap.add_argument("--sessions", type=int, nargs="+", default=[0, 50, 300],
+                    help="fanout: subscriber session counts (default 0 50 300)")
     args = ap.parse_args()
+    if args.scenario != "goals":
+        return pressure(args)
     if args.keep:
         Path(args.keep).mkdir(parents=True, exist_ok=True)
         r = soak(args.minutes, args.hog, args.seed, args.memory_every, args.goal_timeout,

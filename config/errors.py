@@ -43,6 +43,7 @@ The tree (codes in brackets)::
           ├── StartupFailed [startup_failed]
           ├── LogUnreadable [log_unreadable]
           ├── BusError [bus_error]
+          │    └── ListenFailed [listen_failed]
           ├── NoDaemon [no_daemon]
           ├── Rejected [rejected, or the daemon's own code]
           └── WaitFailed [not_arrived, or why]
@@ -275,6 +276,18 @@ class BusError(DaemonError):
     """The Zenoh session could not be opened with the given endpoints."""
 
     code = "bus_error"
+
+
+class ListenFailed(BusError):
+    """The daemon cannot listen on an endpoint (the port is taken, the address is not the
+    machine's, no permission); ``errno`` is the operating system's code when known (systemd
+    is told it, ``ERRNO=``)."""
+
+    code = "listen_failed"
+
+    def __init__(self, message: str, errno: int | None = None) -> None:
+        super().__init__(message)
+        self.errno = errno
 
 
 class NoDaemon(DaemonError):

@@ -331,6 +331,19 @@ class BusConfig:
     """endpoints to connect to; none"""
     zenoh_config: str | None = setting(None, text)
     """a Zenoh JSON5 file (TLS, access control); its endpoints replace ``listen``"""
+    max_message_kb: float = setting(1024.0, number, lo=1.0)
+    """KiB, the largest Zenoh message taken (``transport/link/rx/max_message_size``; at
+    least ``[limits] max_request_bytes`` + 64 KiB); 1024. This and the three below shape
+    the built-in configuration; a ``zenoh_config`` file sets its own"""
+    accept_timeout: float = setting(2.0, positive, unit="s")
+    """s a connection has for its handshake and login (``transport/unicast/accept_timeout``); 2"""
+    accept_pending: int = setting(32, integer, lo=1)
+    """connections in their handshake at once (``transport/unicast/accept_pending``); 32"""
+    max_sessions: int = setting(32, integer, lo=1)
+    """sessions at once (``transport/unicast/max_sessions``); 32"""
+    max_sessions_per_user: int = setting(8, integer, lo=0)
+    """sessions one user may hold at once (a login, a certificate, or without either the
+    remote address), enforced by the daemon over any Zenoh file; 0 = no cap; 8"""
 
 
 # -- [mpc] -----------------------------------------------------------------------------

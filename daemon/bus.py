@@ -14,30 +14,45 @@ key                    kind              payload
 
 Every queryable reply is JSON ``{"accepted": bool, "reason": str, ...}``.
 
-The loop never waits on the network. The state goes out with ``CongestionControl.DROP``
-(a congested link loses a state sample, never a cycle; ``bench/loop.py`` measures the
-call). Requests are taken off Zenoh's threads at once: the callback only puts the query
-in a bounded per-key queue (a full queue is answered "busy" on the spot) and a worker
-thread per key decodes, validates and answers it, so a slow goal (it is planned before
-it is accepted) never delays a ``stop``. Fault records go out
-at once, at high priority, put by the loop before the state of the same cycle.
+The loop never waits on the network, and its cost does not grow with the watchers: the
+loop hands each state to a publisher thread (the newest wins; one the thread had no time
+to put is counted as skipped), which puts it with ``CongestionControl.DROP`` (a congested
+link loses a state sample, never a cycle). A put costs ~2-7 µs per subscribed session,
+outside the interpreter lock (``bench/soak.py --scenario fanout``). Requests are taken off
+Zenoh's threads at once: the callback refuses a payload over ``max_request_bytes`` by its
+length, before it is copied, and otherwise only puts the query in a bounded per-key queue
+(a full queue is answered "busy" on the spot); a worker thread per key decodes, validates
+and answers it, so a slow goal (it is planned before it is accepted) never delays a
+``stop``. Fault records go out at once, at high priority, put by the loop before the state
+of the same cycle.
+
+Transport limits (:class:`TransportLimits`, docs/security.md): every session the daemon
+or a client opens without a Zenoh file gets a message size, accept and session limits
+that fit a rig (Zenoh's own defaults are 1 GiB messages, 100 pending handshakes for 10 s
+and 1000 sessions); the shipped files of ``config/zenoh/`` set the same keys. Zenoh has no
+limit per user: :class:`SessionCap` is the daemon's, on top.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
 import queue
+import re
+import socket
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
-from shovel.config.errors import BusError, NoDaemon
+from shovel.config.errors import BusError, ListenFailed, NoDaemon
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: the queryables of the daemon, one worker each
 REQUEST_KINDS = ("goal", "field", "cmd", "sim")
-#: largest request payload decoded (a hostile request is refused before parsing)
-MAX_REQUEST_BYTES = 4 * 1024 * 1024
+#: largest request payload decoded (a hostile request is refused before parsing); the
+#: default of ``[limits] max_request_bytes``
+MAX_REQUEST_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -52,14 +67,65 @@ class Keys:
         return f"shovel/{self.rig}/{name}"
 
 
+#: what a request's fragments carry on top of its payload (key, headers), in the check of
+#: ``max_message_bytes`` against ``[limits] max_request_bytes``
+MESSAGE_HEADROOM = 64 * 1024
+
+
+@dataclass(frozen=True)
+class TransportLimits:
+    """Zenoh's transport limits, by their keys in Zenoh's ``DEFAULT_CONFIG.json5`` (1.x):
+    the defaults here fit a rig (a handful of operators and watchers on a LAN)."""
+
+    max_message_bytes: int = 1024 * 1024
+    """``transport/link/rx/max_message_size``: a larger (fragmented) message is dropped
+    by Zenoh before it is reassembled (Zenoh's default: 1 GiB)"""
+    accept_timeout_ms: int = 2000
+    """``transport/unicast/accept_timeout``: a connection that has not finished its
+    handshake (and login) in this time is closed (Zenoh's default: 10 s)"""
+    accept_pending: int = 32
+    """``transport/unicast/accept_pending``: connections in their handshake at once; more
+    are closed at once (Zenoh's default: 100)"""
+    max_sessions: int = 32
+    """``transport/unicast/max_sessions``: sessions at once (Zenoh's default: 1000)"""
+    max_links: int = 1
+    """``transport/unicast/max_links``: links per session (Zenoh's default: 1)"""
+
+    KEYS = {"max_message_bytes": "transport/link/rx/max_message_size",
+            "accept_timeout_ms": "transport/unicast/accept_timeout",
+            "accept_pending": "transport/unicast/accept_pending",
+            "max_sessions": "transport/unicast/max_sessions",
+            "max_links": "transport/unicast/max_links"}
+
+    def apply(self, cfg) -> None:
+        """Set every limit in the Zenoh config ``cfg``."""
+        for f in fields(self):
+            cfg.insert_json5(self.KEYS[f.name], json.dumps(int(getattr(self, f.name))))
+
+    @classmethod
+    def of(cls, cfg) -> TransportLimits:
+        """The limits in force in the Zenoh config ``cfg``."""
+        return cls(**{f.name: int(json.loads(cfg.get_json(cls.KEYS[f.name])))
+                      for f in fields(cls)})
+
+    def line(self) -> str:
+        return (f"messages <= {self.max_message_bytes / 1024:g} KiB, handshakes <= "
+                f"{self.accept_pending} for {self.accept_timeout_ms / 1000:g} s, sessions <= "
+                f"{self.max_sessions}")
+
+
+DEFAULT_LIMITS = TransportLimits()
+
+
 def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | None = (),
-                 mode: str = "peer", file: str | None = None):
+                 mode: str = "peer", file: str | None = None,
+                 limits: TransportLimits | None = DEFAULT_LIMITS):
     """A Zenoh config with multicast and gossip scouting off.
 
-    Without ``file``: the given endpoints only, in ``mode``. With ``file`` (a Zenoh
-    JSON5 configuration, e.g. TLS and access control of ``config/zenoh/``): that file,
-    its mode and endpoints, with ``listen``/``connect`` replacing its endpoints where
-    given (not None or empty). Scouting stays off either way.
+    Without ``file``: the given endpoints only, in ``mode``, with ``limits``. With ``file``
+    (a Zenoh JSON5 configuration, e.g. TLS and access control of ``config/zenoh/``): that
+    file, its mode, endpoints and limits, with ``listen``/``connect`` replacing its
+    endpoints where given (not None or empty). Scouting stays off either way.
     """
     import zenoh
 
@@ -69,6 +135,8 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
         else:
             cfg = zenoh.Config()
             cfg.insert_json5("mode", json.dumps(mode))
+            if limits is not None:
+                limits.apply(cfg)
         cfg.insert_json5("scouting/multicast/enabled", "false")
         cfg.insert_json5("scouting/gossip/enabled", "false")
         if file is None or listen:
@@ -81,16 +149,147 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
     return cfg
 
 
+_LISTEN_HINTS = {98: "another process holds it (another `shovel run`?)",
+                 99: "it is not an address of this machine",
+                 13: "a port below 1024 needs CAP_NET_BIND_SERVICE"}
+
+
+def listen_failure(text: str, listen: Sequence[str] | None) -> ListenFailed | None:
+    """Zenoh's error for a listener it could not open, as one line (None if it is not
+    one): ``cannot listen on tcp/127.0.0.1:7447: Address already in use (errno 98; ...)``."""
+    if "listener" not in text.lower():
+        return None
+    m = re.search(r"os error (\d+)", text)
+    errno = int(m.group(1)) if m else None
+    where = re.search(r"bound to (\S+?):? \[", text) or re.search(r"bound to (\S+)", text)
+    endpoint = where.group(1).rstrip(":") if where else ", ".join(listen or []) or "?"
+    why = os.strerror(errno) if errno else text.split("\n")[0][:200]
+    hint = f"; {_LISTEN_HINTS[errno]}" if errno in _LISTEN_HINTS else ""
+    return ListenFailed(f"cannot listen on {endpoint}: {why}"
+                        + (f" (errno {errno}{hint})" if errno else ""), errno)
+
+
 def open_session(listen: Sequence[str] | None = (), connect: Sequence[str] | None = (),
-                 mode: str = "peer", file: str | None = None):
+                 mode: str = "peer", file: str | None = None,
+                 limits: TransportLimits | None = DEFAULT_LIMITS):
+    return open_config(zenoh_config(listen, connect, mode, file, limits), listen, connect,
+                       file)
+
+
+def open_config(cfg, listen: Sequence[str] | None = (), connect: Sequence[str] | None = (),
+                file: str | None = None):
+    """``zenoh.open(cfg)``, its failure a :class:`~shovel.config.errors.BusError` (a
+    :class:`~shovel.config.errors.ListenFailed` in one line for a listener)."""
     import zenoh
 
-    cfg = zenoh_config(listen, connect, mode, file)
     try:
         return zenoh.open(cfg)
     except Exception as e:
+        failed = listen_failure(str(e), listen)
+        if failed is not None:
+            raise failed from None
         where = ", ".join(list(listen or []) + list(connect or [])) or (file or "no endpoint")
         raise BusError(f"cannot open a Zenoh session on {where}: {e}") from None
+
+
+# -- sessions per user ---------------------------------------------------------------------
+
+def _locator_address(locator: str) -> tuple[ipaddress._BaseAddress, int] | None:
+    """``tcp/127.0.0.1:7447`` (or ``tls/[::1]:7447#iface=lo``) as (address, port)."""
+    addr = locator.split("/", 1)[-1].split("#", 1)[0].split("?", 1)[0]
+    host, _, port = addr.rpartition(":")
+    try:
+        ip = ipaddress.ip_address(host.strip("[]").split("%", 1)[0])
+        return (getattr(ip, "ipv4_mapped", None) or ip, int(port))
+    except ValueError:
+        return None
+
+
+def _sock_address(addr) -> tuple[ipaddress._BaseAddress, int] | None:
+    try:
+        ip = ipaddress.ip_address(addr[0].split("%", 1)[0])
+        return (getattr(ip, "ipv4_mapped", None) or ip, int(addr[1]))
+    except (ValueError, TypeError, IndexError):
+        return None
+
+
+def shutdown_socket(local: str, remote: str) -> bool:
+    """Shut down (both ways) this process's TCP socket from ``local`` to ``remote``
+    (Zenoh locators); Zenoh then closes the session that runs on it. True if found."""
+    want = (_locator_address(local), _locator_address(remote))
+    if None in want:
+        return False
+    for name in os.listdir("/proc/self/fd"):
+        try:
+            dup = os.dup(int(name))
+        except (ValueError, OSError):
+            continue
+        try:
+            s = socket.socket(fileno=dup)
+        except OSError:  # not a socket
+            os.close(dup)
+            continue
+        try:
+            if s.type == socket.SOCK_STREAM and \
+                    (_sock_address(s.getsockname()), _sock_address(s.getpeername())) == want:
+                s.shutdown(socket.SHUT_RDWR)
+                return True
+        except OSError:
+            pass
+        finally:
+            s.close()
+    return False
+
+
+class SessionCap:
+    """At most ``cap`` sessions per user at once: the daemon's own limit, on top of Zenoh's
+    global ``max_sessions`` (Zenoh has none per user).
+
+    A session's user is its link's authentication identifier (the user name of a
+    ``usrpwd`` login, the certificate of an mTLS client), or without one its remote
+    address. A link over the cap has its socket shut down (:func:`shutdown_socket`): the
+    session ends, the user's first ``cap`` sessions go on. ``on_refused(user, remote)`` is
+    told (the daemon logs it).
+    """
+
+    def __init__(self, cap: int, on_refused: Callable[[str, str], None] | None = None) -> None:
+        self.cap = int(cap)
+        self.on_refused = on_refused
+        self.refused = 0
+        self._lock = threading.Lock()
+        self._links: dict[str, set[tuple[str, str]]] = {}
+
+    @staticmethod
+    def user_of(link) -> str:
+        who = link.auth_identifier
+        if who:
+            return str(who)
+        addr = _locator_address(str(link.dst))
+        return f"address {addr[0]}" if addr else f"address {link.dst}"
+
+    def sessions(self) -> dict[str, int]:
+        with self._lock:
+            return {u: len(k) for u, k in self._links.items() if k}
+
+    def on_event(self, event) -> None:
+        """A Zenoh link event (``declare_link_events_listener``)."""
+        import zenoh
+
+        link = event.link
+        key = (str(link.src), str(link.dst))
+        user = self.user_of(link)
+        with self._lock:
+            links = self._links.setdefault(user, set())
+            if event.kind == zenoh.SampleKind.DELETE:
+                links.discard(key)
+                return
+            if len(links) < self.cap:
+                links.add(key)
+                return
+            self.refused += 1
+        shutdown_socket(*key)
+        if self.on_refused is not None:
+            self.on_refused(user, key[1])
 
 
 def json_depth(obj) -> int:
@@ -149,10 +348,16 @@ class DaemonBus:
                  kinds: Sequence[str] = ("goal", "field", "cmd"), queue_size: int = 8,
                  max_request_bytes: int = MAX_REQUEST_BYTES,
                  zenoh_file: str | None = None,
-                 on_oversized: Callable[[str, int, dict], None] | None = None) -> None:
+                 on_oversized: Callable[[str, int, dict], None] | None = None,
+                 limits: TransportLimits = DEFAULT_LIMITS,
+                 max_sessions_per_user: int = 0,
+                 on_session_refused: Callable[[str, str], None] | None = None) -> None:
         self.keys = Keys(rig)
         self.handler = handler
         self.on_oversized = on_oversized
+        self.limits = limits   # without a Zenoh file; with one, the file's (after open())
+        self.session_cap = SessionCap(max_sessions_per_user, on_session_refused) \
+            if max_sessions_per_user > 0 else None
         self.listen, self.connect, self.mode = list(listen), list(connect), mode
         self.kinds = tuple(kinds)
         self.queue_size = queue_size
@@ -169,13 +374,29 @@ class DaemonBus:
         self._running = False
         self._served = threading.local()   # the payload a worker thread is answering
         self.oversized = 0
+        self.state_skipped = 0     # states replaced by a newer one before they went out
+        self._state_next: bytes | None = None
+        self._state_ready = threading.Event()
+        self._state_lock = threading.Lock()
 
     def open(self) -> None:
         import zenoh
 
-        self._session = open_session(self.listen, self.connect, self.mode, self.zenoh_file)
+        cfg = zenoh_config(self.listen, self.connect, self.mode, self.zenoh_file, self.limits)
+        self.limits = TransportLimits.of(cfg)
+        need = self.max_request_bytes + MESSAGE_HEADROOM
+        if self.limits.max_message_bytes < need:
+            raise BusError(f"the Zenoh message size limit ({self.limits.max_message_bytes} "
+                           f"bytes, transport/link/rx/max_message_size"
+                           f"{f' of {self.zenoh_file}' if self.zenoh_file else ''}) is "
+                           f"below [limits] max_request_bytes + {MESSAGE_HEADROOM} = {need}: "
+                           f"requests that size would be dropped unanswered")
+        self._session = open_config(cfg, self.listen, self.connect, self.zenoh_file)
         s = self._session
         self._running = True
+        if self.session_cap is not None:
+            self._entities.append(s.info.declare_link_events_listener(
+                self.session_cap.on_event, history=True))
         self._state_pub = s.declare_publisher(
             self.keys.state, encoding=zenoh.Encoding.APPLICATION_JSON,
             congestion_control=zenoh.CongestionControl.DROP, express=True)
@@ -194,17 +415,36 @@ class DaemonBus:
             self._entities.append(s.declare_queryable(getattr(self.keys, kind),
                                                       self._enqueue(kind, q)))
         self._token = s.liveliness().declare_token(self.keys.alive)
+        t = threading.Thread(target=self._publish_states, name="bus-state", daemon=True)
+        t.start()
+        self._threads.append(t)
 
     # -- publications (called from the loop) -------------------------------------------
     def publish_state(self, payload: bytes) -> bool:
-        """Put one state sample; never blocks (a congested link drops the sample)."""
-        try:
-            self._state_pub.put(payload)
-        except Exception:
-            self.state_errors += 1
-            return False
-        self.state_published += 1
+        """Hand one state sample to the publisher thread; never blocks, costs the same
+        whatever the number of watchers (the newest sample wins)."""
+        with self._state_lock:
+            if self._state_next is not None:
+                self.state_skipped += 1
+            self._state_next = payload
+        self._state_ready.set()
         return True
+
+    def _publish_states(self) -> None:
+        """The publisher thread: puts the newest state (a congested link drops it)."""
+        while self._running:
+            self._state_ready.wait(0.5)
+            self._state_ready.clear()
+            with self._state_lock:
+                payload, self._state_next = self._state_next, None
+            if payload is None or not self._running:
+                continue
+            try:
+                self._state_pub.put(payload)
+            except Exception:
+                self.state_errors += 1
+                continue
+            self.state_published += 1
 
     def publish_fault(self, payload: bytes) -> bool:
         """Put a fault record at once, at high priority, ahead of the cycle's state sample
@@ -279,6 +519,7 @@ class DaemonBus:
 
     def close(self) -> None:
         self._running = False
+        self._state_ready.set()
         for q in self._queues.values():
             try:
                 q.put_nowait(None)

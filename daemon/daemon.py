@@ -24,8 +24,8 @@ import numpy as np
 
 from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
 from shovel.config.rig import RigConfig
-from shovel.config.settings import DaemonConfig, LogConfig
-from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, decode_json
+from shovel.config.settings import BusConfig, DaemonConfig, LogConfig
+from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, TransportLimits, decode_json
 from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
 from shovel.daemon.lifecycle import Lifecycle, Verdict
 from shovel.daemon.logger import McapLogger
@@ -49,11 +49,14 @@ class DaemonSettings:
     daemon: DaemonConfig
     log: LogConfig
     max_obstacles: int
+    bus: BusConfig = BusConfig()
+    fault_injection: bool = False   # serve shovel/R/sim (loopback rig, tests)
 
     @classmethod
     def from_config(cls, cfg: RigConfig, rig: str | None = None,
                     listen: list[str] | None = None, log_dir: str | None = None,
-                    zenoh_file: str | None = None) -> DaemonSettings:
+                    zenoh_file: str | None = None,
+                    fault_injection: bool = False) -> DaemonSettings:
         """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``) with these overrides."""
         bus = cfg.bus
         default_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or cfg.log.dir
@@ -66,7 +69,15 @@ class DaemonSettings:
             listen_eps = list(bus.listen) if bus.listen is not None else [DEFAULT_ENDPOINT]
         return cls(rig=rig or cfg.name, listen=listen_eps, connect=list(bus.connect),
                    log_dir=Path(log_dir or default_dir), zenoh_file=zfile, daemon=cfg.daemon,
-                   log=cfg.log, max_obstacles=cfg.limits.max_obstacles)
+                   log=cfg.log, max_obstacles=cfg.limits.max_obstacles, bus=bus,
+                   fault_injection=fault_injection)
+
+    def transport_limits(self) -> TransportLimits:
+        """The Zenoh limits of the built-in configuration, from ``[bus]``."""
+        b = self.bus
+        return TransportLimits(max_message_bytes=int(b.max_message_kb * 1024),
+                               accept_timeout_ms=int(b.accept_timeout * 1000),
+                               accept_pending=b.accept_pending, max_sessions=b.max_sessions)
 
 
 def make_controller(cfg):
@@ -148,11 +159,18 @@ class Daemon:
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
                       "driver": self.driver.kind})
-        kinds = ["goal", "field", "cmd"] + (["sim"] if self.driver.injectable else [])
+        # fault injection (shovel/R/sim) exists only when asked for, on a rig that has it
+        if self.s.fault_injection and not self.driver.injectable:
+            raise InvalidConfig(f"--allow-fault-injection: the {self.driver.kind} driver "
+                                f"has no fault injection (the loopback rig has)")
+        kinds = ["goal", "field", "cmd"] + (["sim"] if self.s.fault_injection else [])
         self.bus = DaemonBus(self.s.rig, self.handle, listen=self.s.listen,
                              connect=self.s.connect, kinds=kinds,
                              max_request_bytes=self.cfg.limits.max_request_bytes,
-                             zenoh_file=self.s.zenoh_file, on_oversized=self._log_oversized)
+                             zenoh_file=self.s.zenoh_file, on_oversized=self._log_oversized,
+                             limits=self.s.transport_limits(),
+                             max_sessions_per_user=self.s.bus.max_sessions_per_user,
+                             on_session_refused=self._log_session_refused)
         self.planner = PlannerProcess(timeout=d.planning_timeout)
         self.loop = ControlLoop(
             self.cfg, self.driver, self.controller, lifecycle,
@@ -173,6 +191,7 @@ class Daemon:
             loop.stop()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        failed = False
         try:
             # the helper threads (MCAP writer, Zenoh's runtime, request workers) inherit
             # this: real-time below the loop, off the loop's CPU, so that a normal process
@@ -189,11 +208,20 @@ class Daemon:
                                     f"{e.strerror}") from None
             _say(f"logging to {path}")
             self.planner.start()
-            self.bus.open()
+            try:
+                self.bus.open()
+            except ShovelError as e:  # one line on stderr, exit 2; systemd is told why
+                failed = True
+                self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
+                raise
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
             _say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
                  + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
+            cap = self.s.bus.max_sessions_per_user
+            _say(f"bus limits: {self.bus.limits.line()}, "
+                 + (f"{cap} per user" if cap else "no cap per user")
+                 + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
             rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
@@ -216,7 +244,7 @@ class Daemon:
             _say(f"stopping ({stop_reason['signal'] or 'loop ended'}): {loop.status_line()}")
             return 0
         finally:
-            self.notifier.stopping(f"stopping: {loop.status_line()}")
+            self.notifier.stopping(None if failed else f"stopping: {loop.status_line()}")
             self._shutdown()
             for s, h in old.items():
                 signal.signal(s, h)
@@ -280,6 +308,10 @@ class Daemon:
         if kind == "sim":
             return self._sim(obj)
         return {"accepted": False, "error": "unknown", "reason": f"no such request {kind!r}"}
+
+    def _log_session_refused(self, user: str, remote: str) -> None:
+        self.logger.log("/log", {"event": "session_refused", "user": user, "remote": remote,
+                                 "cap": self.s.bus.max_sessions_per_user})
 
     def _log_oversized(self, kind: str, size: int, reply: dict) -> None:
         """A goal or field request the bus refused for its size, never copied."""

@@ -97,6 +97,14 @@ class Notifier:
             fields["STATUS"] = status
         return self.notify(**fields)
 
+    def failed(self, status: str, errno: int | None = None) -> bool:
+        """Why the service cannot run: ``STATUS=`` (shown by ``systemctl status``) and the
+        ``ERRNO=`` of the failure when there is one; sent before the exit."""
+        fields: dict[str, object] = {"STATUS": status.replace("\n", " ")}
+        if errno:
+            fields["ERRNO"] = int(errno)
+        return self.notify(**fields)
+
     def watchdog(self) -> bool:
         return self.notify(WATCHDOG=1)
 

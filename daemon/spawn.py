@@ -40,13 +40,15 @@ class DaemonProcess:
         configuration its clients here use (credentials); None: plain loopback TCP.
     args
         More ``shovel run`` options (e.g. ``["--sim-start", "1", "16"]``).
+    fault_injection
+        Run with ``--allow-fault-injection`` (the ``shovel/R/sim`` queryable of tests).
     """
 
     def __init__(self, log_dir: str | Path, *, config: str | Path | None = None,
                  rig: str = "rt100", driver: str | None = None, endpoint: str | None = None,
                  env: dict[str, str] | None = None, zenoh_config: str | Path | None = None,
                  client_config: str | Path | None = None,
-                 args: list[str] | None = None) -> None:
+                 args: list[str] | None = None, fault_injection: bool = False) -> None:
         self.log_dir = Path(log_dir)
         self.config = config
         self.rig = rig
@@ -55,7 +57,7 @@ class DaemonProcess:
         self.env = dict(env or {})
         self.zenoh_config = zenoh_config
         self.client_config = client_config
-        self.args = list(args or [])
+        self.args = list(args or []) + (["--allow-fault-injection"] if fault_injection else [])
         self.proc: subprocess.Popen | None = None
         self.stderr_path = self.log_dir / "daemon-stderr.txt"
 

@@ -96,13 +96,14 @@ class Recorder:
 
 
 @contextmanager
-def running_rig(log_dir: Path) -> Iterator[tuple]:
-    """The daemon on the default (loopback) rig logging to ``log_dir``, a bus client and
-    a :class:`Recorder` on it, as ``(daemon, client, recorder)``; afterwards the client is
-    closed and the daemon killed if it still runs (a test may have stopped it itself)."""
+def running_rig(log_dir: Path, fault_injection: bool = False) -> Iterator[tuple]:
+    """The daemon on the default (loopback) rig logging to ``log_dir`` (with
+    ``--allow-fault-injection`` if asked), a bus client and a :class:`Recorder` on it, as
+    ``(daemon, client, recorder)``; afterwards the client is closed and the daemon killed
+    if it still runs (a test may have stopped it itself)."""
     from shovel.daemon.spawn import DaemonProcess
 
-    d = DaemonProcess(log_dir).start()
+    d = DaemonProcess(log_dir, fault_injection=fault_injection).start()
     c = d.client()
     try:
         yield d, c, Recorder(c)

@@ -94,7 +94,8 @@ def notify():
 def daemon(tmp_path_factory, notify):
     log_dir = tmp_path_factory.mktemp("e2e-logs")
     d = DaemonProcess(log_dir, env={"NOTIFY_SOCKET": "@" + notify.name,
-                                    "WATCHDOG_USEC": "1000000"}, args=START_ARGS)
+                                    "WATCHDOG_USEC": "1000000"}, args=START_ARGS,
+                      fault_injection=True)
     d.start(timeout=60)
     yield d
     if d.running():

@@ -213,14 +213,25 @@ def test_bus_queryables_publications_and_liveliness():
             assert not bad["accepted"] and "kaboom" in bad["reason"]
             bad = client.query("cmd", b'{"cmd": NaN}')
             assert not bad["accepted"] and "NaN" in bad["reason"]
-            for i in range(10):
+            for i in range(10):   # at a loop's pace: every one goes out
                 assert bus.publish_state(json.dumps({"cycle": i}).encode())
+                time.sleep(0.01)
             bus.publish_fault(b'{"kind": "test"}')
             deadline = time.monotonic() + 3
             while (len(states) < 10 or not faults) and time.monotonic() < deadline:
                 time.sleep(0.02)
             assert [s["cycle"] for s in states] == list(range(10))
             assert faults == [{"kind": "test"}]
+            # faster than the publisher thread: the newest state wins, the others are
+            # counted as skipped (a watcher wants the latest state, not a backlog)
+            for i in range(10, 2010):
+                bus.publish_state(json.dumps({"cycle": i}).encode())
+            deadline = time.monotonic() + 3
+            while states[-1]["cycle"] != 2009 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            got = [s["cycle"] for s in states[10:]]
+            assert got == sorted(got) and got[-1] == 2009
+            assert bus.state_skipped + bus.state_published == 2010
     finally:
         bus.close()
 

@@ -50,7 +50,7 @@ RATE_FLOOR = 0.75 / STEP
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
-    with running_rig(tmp_path_factory.mktemp("faults")) as r:
+    with running_rig(tmp_path_factory.mktemp("faults"), fault_injection=True) as r:
         yield r
 
 
@@ -192,7 +192,8 @@ def test_no_progress_is_a_fault(tmp_path):
     """Both plane axes stuck, the driver's own stall check off: only the loop's progress
     watch can tell that the rig goes nowhere."""
     cfg = rig_file(tmp_path, stall_time_s="0.0", progress_timeout="1.5")
-    with DaemonProcess(tmp_path / "logs", config=cfg) as d, d.client() as c:
+    with DaemonProcess(tmp_path / "logs", config=cfg, fault_injection=True) as d, \
+            d.client() as c:
         rec = Recorder(c)
         start_move(c, rec)
         for axis in CFG.plane:

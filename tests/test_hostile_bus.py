@@ -4,7 +4,7 @@ Property: every goal, field and command request, however malformed (random bytes
 random JSON, NaN and infinities, enormous numbers, wrong types, unknown keys, huge or deep
 payloads, fields over the obstacle limit), gets a reply that says whether it was accepted
 and why not; the daemon never crashes nor stalls a cycle; the ``/goal`` log records every
-goal and field request with its verdict.
+goal and field request with its verdict, or (a refusal over ``[log] refused_per_s``) counts it.
 """
 
 from __future__ import annotations
@@ -132,12 +132,20 @@ def test_daemon_kept_its_rate_and_logged_every_request(rig):
     s = rec.last()
     assert s["mode"] in ("idle", "stopped", "arrived", "moving")
     assert d.terminate() == 0
-    msgs, finalized = log_records(d.log_dir, {"/goal", "/timing"})
+    msgs, finalized = log_records(d.log_dir, {"/goal", "/timing", "/log"})
     assert all(finalized)
     goal_log = [m.data for m in msgs if m.topic == "/goal"]
-    assert sum(g["event"] in ("accepted", "rejected") for g in goal_log) == SENT["goal"]
-    assert sum(g["event"] == "field" for g in goal_log) == SENT["field"]
+    # every goal and field request is in the log, or counted: refusals are logged as
+    # digests at most [log] refused_per_s a second and the rest counted in the closing
+    # record (docs/reliability.md)
+    closed = [m.data for m in msgs if m.topic == "/log" and m.data["event"] == "closed"][-1]
+    logged = sum(g["event"] in ("accepted", "rejected") for g in goal_log) + \
+        sum(g["event"] == "field" for g in goal_log)
+    assert logged + closed["refused"]["suppressed"] == SENT["goal"] + SENT["field"]
+    assert closed["refused"]["logged"] == sum(not g["accepted"] for g in goal_log)
     assert all(g.get("reason") for g in goal_log if g["event"] in ("rejected", "field"))
+    assert all(set(g["request"]) == {"bytes", "sha256", "head"}
+               for g in goal_log if not g["accepted"] and "request" in g)
     timing = [m.data for m in msgs if m.topic == "/timing"
               and WINDOW["start_ns"] <= m.log_time <= end_ns]
     assert len(timing) > 30

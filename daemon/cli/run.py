@@ -27,6 +27,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="a Zenoh JSON5 configuration (TLS, access control; docs/security.md); "
                         "its endpoints replace [bus] listen, --listen still overrides them")
+    p.add_argument("--allow-fault-injection", action="store_true",
+                   help="loopback driver only: serve shovel/R/sim, the fault injection of "
+                        "tests (disconnect, stale, jump, stuck, solver); off by default, "
+                        "anyone who may send a goal could use it (docs/security.md)")
     p.set_defaults(func=run)
 
 
@@ -39,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidConfig("--rig must be a plain name (no / * ? $ # or spaces)")
     cfg = load_config(args.config)
     settings = DaemonSettings.from_config(cfg, rig=args.rig, listen=args.listen,
-                                          log_dir=args.log_dir, zenoh_file=args.zenoh_config)
+                                          log_dir=args.log_dir, zenoh_file=args.zenoh_config,
+                                          fault_injection=args.allow_fault_injection)
     if args.sim_start is not None and not all(math.isfinite(v) for v in args.sim_start):
         raise InvalidConfig("--sim-start needs finite numbers")
     return Daemon(cfg, settings, driver_kind=args.driver, sim_start=args.sim_start).run()
