@@ -138,8 +138,13 @@ def check_target(field, target: np.ndarray, travel: np.ndarray, margin: float,
 
 # -- the planner process -----------------------------------------------------------------
 
-def _planner_main(conn, nice: int) -> None:
-    """The planner process: plan requests in, plans (or typed errors) out, until EOF."""
+def _planner_main(conn, nice: int, parent: int | None = None) -> None:
+    """The planner process: plan requests in, plans (or typed errors) out, until EOF; it
+    exits within 0.2 s of the daemon's death, mid-plan too (:func:`~.spawn.watch_parent`)."""
+    if parent is not None:
+        from shovel.daemon.spawn import watch_parent
+
+        watch_parent(parent)
     try:
         os.nice(nice)
     except OSError:
@@ -184,7 +189,8 @@ class PlannerProcess:
 
     def start(self) -> None:
         parent, child = self._ctx.Pipe()
-        self._proc = self._ctx.Process(target=_planner_main, args=(child, self.nice),
+        self._proc = self._ctx.Process(target=_planner_main,
+                                       args=(child, self.nice, os.getpid()),
                                        name="shovel-planner", daemon=True)
         self._proc.start()
         child.close()

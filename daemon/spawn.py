@@ -1,4 +1,14 @@
-"""Run ``shovel run`` as a child process on a free loopback port (demo, bench, tests)."""
+"""Run ``shovel run`` as a child process on a free loopback port (demo, bench, tests), and
+the parent-death watch of the daemon's children.
+
+A child must not outlive the process that started it: a planner process left behind by a
+SIGKILLed daemon keeps planning for nobody, and a daemon left behind by a killed test or
+demo keeps the rig's port and drives the rig with nobody watching. :func:`watch_parent`
+ends a child once its parent is gone (it checks ``getppid()``: a dead parent's children
+are re-parented), whatever thread started it; the planner process (daemon/goals.py) runs
+it, and ``shovel run`` does when :data:`PARENT_ENV` names its parent (:class:`DaemonProcess`
+sets it), stopping as on SIGTERM: outputs zero, the log finalized.
+"""
 
 from __future__ import annotations
 
@@ -7,10 +17,45 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from shovel.config.errors import StartupFailed
+
+#: the environment variable that asks ``shovel run`` to stop when this pid is gone
+PARENT_ENV = "SHOVEL_PARENT_PID"
+
+
+def watch_parent(parent: int, on_death: Callable[[], None] | None = None,
+                 interval: float = 0.2) -> threading.Thread:
+    """Call ``on_death`` (default: exit at once) from a thread once ``parent`` is no longer
+    this process's parent, checked every ``interval`` seconds."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        if on_death is not None:
+            on_death()
+        else:
+            os._exit(1)
+
+    t = threading.Thread(target=watch, name="parent-watch", daemon=True)
+    t.start()
+    return t
+
+
+def watch_parent_from_env() -> bool:
+    """In ``shovel run``: if :data:`PARENT_ENV` names a parent, SIGTERM this process when
+    it is gone (a clean stop). True if watching."""
+    try:
+        parent = int(os.environ.get(PARENT_ENV, ""))
+    except ValueError:
+        return False
+    if os.getppid() != parent:   # gone already: stop before starting anything
+        sys.exit(f"shovel run: the process that started it ({parent}) is gone")
+    watch_parent(parent, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    return True
 
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
@@ -80,7 +125,8 @@ class DaemonProcess:
         self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed in wait()
         self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
                                      stdout=self._stderr, stderr=self._stderr,
-                                     env={**os.environ, **self.env})
+                                     env={**os.environ, PARENT_ENV: str(os.getpid()),
+                                          **self.env})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -38,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import InvalidConfig
     from shovel.config.rig import load_config
     from shovel.daemon.daemon import Daemon, DaemonSettings
+    from shovel.daemon.spawn import watch_parent_from_env
 
     if args.rig is not None and (not args.rig or any(c in args.rig for c in "/*?$# ")):
         raise InvalidConfig("--rig must be a plain name (no / * ? $ # or spaces)")
@@ -47,4 +48,5 @@ def run(args: argparse.Namespace) -> int:
                                           fault_injection=args.allow_fault_injection)
     if args.sim_start is not None and not all(math.isfinite(v) for v in args.sim_start):
         raise InvalidConfig("--sim-start needs finite numbers")
+    watch_parent_from_env()   # started by DaemonProcess: stop when its process is gone
     return Daemon(cfg, settings, driver_kind=args.driver, sim_start=args.sim_start).run()
