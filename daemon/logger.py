@@ -764,3 +764,100 @@ def _read(path: Path, topics: set[str] | None, status: dict | None) -> Iterator[
                 status["finalized"] = True
     finally:
         fh.close()
+
+
+@dataclass
+class Recovered:
+    """What :func:`recover` wrote."""
+
+    messages: int            # every message readable in the input, now in the output
+    topics: dict[str, int]   # ... by topic
+    truncated: bool          # the input stopped at a damaged or partial record
+    finalized: bool          # the input had its footer already (nothing was lost anyway)
+    input_bytes: int
+
+
+def recover(src: str | Path, dst: str | Path,
+            progress: Callable[[int, int], None] | None = None) -> Recovered:
+    """Rewrite the MCAP file ``src`` (typically one a killed daemon left without summary
+    or footer, which the mcap library's indexed readers see as empty) into ``dst``: a valid,
+    finalized, indexed file with every record readable in ``src`` (schemas, channels,
+    metadata, and every message up to the last whole one), which ``make_reader(...,
+    validate_crcs=True)``, ``NonSeekingReader`` and Foxglove open. ``dst`` also holds a
+    ``shovel.recovered`` metadata record: where it came from and what was lost.
+    ``progress(bytes read, bytes total)`` is called as it goes.
+    """
+    from mcap.records import Channel, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    from shovel.config.errors import LogUnreadable, OutputError
+
+    src, dst = Path(src), Path(dst)
+    if src.resolve() == dst.resolve():
+        raise OutputError(f"{dst}: the output must be another file than the input")
+    try:
+        fh = open(src, "rb")  # noqa: SIM115 - closed below
+        total = os.fstat(fh.fileno()).st_size
+    except OSError as e:
+        raise LogUnreadable(f"{src}: cannot open ({e.strerror})") from None
+    schemas: dict[int, int] = {}     # input schema id -> output schema id
+    channels: dict[int, int] = {}
+    topics: dict[str, int] = {}
+    by_id: dict[int, str] = {}
+    truncated = finalized = False
+    n = 0
+    try:
+        out = open(dst, "wb")  # noqa: SIM115 - closed below
+    except OSError as e:
+        fh.close()
+        raise OutputError(f"{dst}: cannot write ({e.strerror})") from None
+    try:
+        with out:
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            writer.start(profile="", library="shovel log recover")
+            records = StreamReader(fh, skip_magic=False).records
+            last_report = 0
+            while True:
+                try:
+                    rec = next(records)
+                except StopIteration:
+                    break
+                except Exception as e:  # the cut-off tail
+                    if not by_id and n == 0 and not schemas:
+                        raise LogUnreadable(f"{src}: not an MCAP file "
+                                            f"({type(e).__name__})") from None
+                    truncated = True
+                    break
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = writer.register_channel(
+                        rec.topic, rec.message_encoding, schemas.get(rec.schema_id, 0),
+                        dict(rec.metadata))
+                    by_id[rec.id] = rec.topic
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    writer.add_message(channels[rec.channel_id], rec.log_time, rec.data,
+                                       rec.publish_time, rec.sequence)
+                    n += 1
+                    topic = by_id[rec.channel_id]
+                    topics[topic] = topics.get(topic, 0) + 1
+                elif isinstance(rec, Metadata):
+                    writer.add_metadata(rec.name, dict(rec.metadata))
+                elif isinstance(rec, Footer):
+                    finalized = True
+                if progress is not None and n - last_report >= 5000:
+                    last_report = n
+                    progress(fh.tell(), total)
+            writer.add_metadata("shovel.recovered", {
+                "from": str(src), "messages": str(n), "truncated": str(truncated).lower(),
+                "input_bytes": str(total)})
+            writer.finish()
+    except BaseException:
+        dst.unlink(missing_ok=True)   # no half-written output
+        raise
+    finally:
+        fh.close()
+    if progress is not None:
+        progress(total, total)
+    return Recovered(n, topics, truncated, finalized, total)

@@ -21,9 +21,11 @@ import time
 
 import pytest
 from rig_watch import UNRELATED_MISSES, Recorder, assert_every_cycle, log_records
+from test_log_recover import standard_readers
 from test_loop import PointController
 
 from shovel.config.rig import load_config
+from shovel.daemon.cli import main
 from shovel.daemon.jsonio import encode
 from shovel.daemon.lifecycle import Lifecycle, Mode
 from shovel.daemon.logger import McapLogger, RateLimit, read_log, request_digest
@@ -266,3 +268,7 @@ def test_sigkill_during_a_flood_loses_at_most_two_flush_intervals(tmp_path):
     lost = last - cycles[-1]
     print(f"SIGKILL during the flood: last cycle seen {last}, last logged {cycles[-1]}")
     assert lost <= math.ceil(2 * CFG.log.flush_interval / STEP) + 2, (cycles[-1], last)
+    # `shovel log recover` makes the killed file one the standard readers read whole
+    out = tmp_path / "recovered.mcap"
+    assert main(["log", "recover", str(d.log_paths()[0]), str(out)]) == 0
+    assert standard_readers(out) == [cycles, cycles]

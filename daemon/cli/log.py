@@ -1,4 +1,5 @@
-"""``shovel log summary FILE`` and ``shovel log plot FILE OUT.png``: a run's MCAP log."""
+"""``shovel log summary FILE``, ``shovel log plot FILE OUT.png`` and ``shovel log recover IN
+OUT``: a run's MCAP log."""
 
 from __future__ import annotations
 
@@ -21,6 +22,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("out", metavar="OUT.png")
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=run_plot)
+    r = ls.add_parser("recover", help="rewrite a killed daemon's file as a valid, indexed MCAP",
+                      description="Rewrite an MCAP log cut off by a crash or a SIGKILL (no "
+                                  "summary, no footer: the mcap library's indexed readers "
+                                  "and Foxglove see no message in it) into a valid, "
+                                  "finalized, indexed file with every record that is "
+                                  "readable in it. The input is left as it is.")
+    r.add_argument("file", metavar="IN.mcap")
+    r.add_argument("out", metavar="OUT.mcap")
+    r.add_argument("--json", action="store_true", help="print JSON")
+    r.set_defaults(func=run_recover)
 
 
 def run_summary(args: argparse.Namespace) -> int:
@@ -41,4 +52,31 @@ def run_plot(args: argparse.Namespace) -> int:
 
     out = plot_log(read_log(args.file), args.out, title=Path(args.file).name)
     print(dumps({"ok": True, "plot": str(out)}) if args.json else f"wrote {out}")
+    return 0
+
+
+def run_recover(args: argparse.Namespace) -> int:
+    import sys
+
+    from shovel.daemon.jsonio import dumps
+    from shovel.daemon.logger import recover
+
+    def progress(done: int, total: int) -> None:
+        if sys.stderr.isatty() and total:
+            print(f"\r  recovering: {100 * done / total:5.1f} %", end="", file=sys.stderr,
+                  flush=True)
+
+    r = recover(args.file, args.out, progress)
+    if sys.stderr.isatty():
+        print(file=sys.stderr)
+    if args.json:
+        print(dumps({"ok": True, "out": args.out, "messages": r.messages, "topics": r.topics,
+                     "truncated": r.truncated, "finalized": r.finalized}))
+    else:
+        state = ("was finalized already" if r.finalized else
+                 "was cut off: its tail (a partial record) is not in the output"
+                 if r.truncated else "had no footer")
+        print(f"wrote {args.out}: {r.messages} messages "
+              f"({', '.join(f'{t} {k}' for t, k in sorted(r.topics.items()))}); the input "
+              f"{state}")
     return 0
