@@ -462,6 +462,90 @@ def print_writer(r: dict) -> None:
         print(f"| {k} | {v} |")
 
 
+def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
+    """The state put's cost on the loop against the number of subscriber sessions: the
+    daemon's ``publish`` phase (its loop hands the state to the publisher thread) with N
+    sessions subscribed, and, for the same N, a bare ``put`` on a publisher of this
+    process with N sessions subscribed (what the loop paid when it put the state itself,
+    the old way)."""
+    import zenoh
+
+    from shovel.daemon.bus import TransportLimits, zenoh_config
+    from shovel.daemon.spawn import free_endpoint
+
+    cfg_path = bench_config(tmp, None)
+    text = cfg_path.read_text()
+    text = text.replace("max_sessions = 32 ", "max_sessions = 1000 ")
+    text = text.replace("max_sessions_per_user = 8 ", "max_sessions_per_user = 0 ")
+    cfg_path.write_text(text)
+    limits = TransportLimits(max_sessions=1000)
+
+    def subscribers(endpoint: str, key: str, n: int) -> list:
+        out = []
+        for _ in range(n):
+            z = zenoh.open(zenoh_config(None, [endpoint], "client"))
+            z.declare_subscriber(key, zenoh.handlers.RingChannel(1))   # no Python per sample
+            out.append(z)
+        return out
+
+    d = DaemonProcess(tmp / "logs", config=cfg_path).start()
+    windows, direct = {}, {}
+    payload = json.dumps({"cycle": 1, "pad": "x" * 1100}).encode()   # a state's size
+    try:
+        for n in counts:
+            subs = subscribers(d.endpoint, f"shovel/{d.rig}/state", n)
+            time.sleep(3.0)
+            t0 = time.time_ns()
+            time.sleep(window)
+            windows[n] = (t0, time.time_ns())
+            for z in subs:
+                z.close()
+            # the old way, measured here: a put with n sessions subscribed
+            ep = free_endpoint()
+            peer = zenoh.open(zenoh_config([ep], None, "peer", limits=limits))
+            pub = peer.declare_publisher("bench/state",
+                                         congestion_control=zenoh.CongestionControl.DROP,
+                                         express=True)
+            subs = subscribers(ep, "bench/state", n)
+            time.sleep(2.0)
+            took = []
+            for _ in range(int(window / 0.03)):
+                t = time.perf_counter()
+                pub.put(payload)
+                took.append((time.perf_counter() - t) * 1e3)
+                time.sleep(0.03)
+            direct[n] = pct(took)
+            for z in subs:
+                z.close()
+            peer.close()
+    finally:
+        d.terminate(60)
+    msgs = [m for p in sorted((tmp / "logs").glob("*.mcap"))
+            for m in read_log(p, {"/timing"}).messages]
+    rows = []
+    for n in counts:
+        t0, t1 = windows[n]
+        tm = [m.data for m in msgs if t0 <= m.log_time <= t1]
+        rows.append({"sessions": n, "cycles": len(tm),
+                     "publish_ms": pct([t["phases"].get("publish", np.nan) for t in tm]),
+                     "lateness_ms": pct([t["lateness_ms"] for t in tm]),
+                     "missed": tm[-1]["missed"] - tm[0]["missed"] if tm else None,
+                     "direct_put_ms": direct[n]})
+    return {"rows": rows, "window_s": window}
+
+
+def print_fanout(r: dict) -> None:
+    f = "{:.3f} / {:.3f}"
+    print(f"machine: {r['machine']}; {r['window_s']:g} s per count\n")
+    print("| subscriber sessions | daemon loop: publish phase p50 / p99 (ms) | loop lateness "
+          "p50 / p99 (ms) | missed slots | the old way: put on the caller's thread p50 / p99 "
+          "(ms) |\n|---|---|---|---|---|")
+    for row in r["rows"]:
+        print(f"| {row['sessions']} | {f.format(*row['publish_ms'][:2])} | "
+              f"{f.format(*row['lateness_ms'][:2])} | {row['missed']} | "
+              f"{f.format(*row['direct_put_ms'][:2])} |")
+
+
 def pressure(args: argparse.Namespace) -> int:
     machine = f"{os.cpu_count()} CPUs, {cpu_model()}; Python {platform.python_version()}; " \
               f"load {os.getloadavg()[0]:.2f} at the start"

@@ -337,13 +337,13 @@ class BusConfig:
     the built-in configuration; a ``zenoh_config`` file sets its own"""
     accept_timeout: float = setting(2.0, positive, unit="s")
     """s a connection has for its handshake and login (``transport/unicast/accept_timeout``); 2"""
-    accept_pending: int = setting(32, integer, lo=1)
-    """connections in their handshake at once (``transport/unicast/accept_pending``); 32"""
+    accept_pending: int = setting(256, integer, lo=1)
+    """connections in their handshake at once (``transport/unicast/accept_pending``); 256"""
     max_sessions: int = setting(32, integer, lo=1)
     """sessions at once (``transport/unicast/max_sessions``); 32"""
     max_sessions_per_user: int = setting(8, integer, lo=0)
-    """sessions one user may hold at once (a login, a certificate, or without either the
-    remote address), enforced by the daemon over any Zenoh file; 0 = no cap; 8"""
+    """sessions one user may hold at once (by client certificate with mutual TLS, else by
+    client address), enforced by the daemon over any Zenoh file; 0 = no cap; 8"""
 
 
 # -- [mpc] -----------------------------------------------------------------------------

@@ -83,35 +83,41 @@ class TransportLimits:
     accept_timeout_ms: int = 2000
     """``transport/unicast/accept_timeout``: a connection that has not finished its
     handshake (and login) in this time is closed (Zenoh's default: 10 s)"""
-    accept_pending: int = 32
+    accept_pending: int = 256
     """``transport/unicast/accept_pending``: connections in their handshake at once; more
-    are closed at once (Zenoh's default: 100)"""
+    are closed at once (Zenoh's default: 100). Many and short (``accept_timeout``): a
+    flood of handshakes that keeps new sessions out must open ``accept_pending /
+    accept_timeout`` = 128 a second"""
     max_sessions: int = 32
     """``transport/unicast/max_sessions``: sessions at once (Zenoh's default: 1000)"""
     max_links: int = 1
     """``transport/unicast/max_links``: links per session (Zenoh's default: 1)"""
+    shared_memory: bool = False
+    """``transport/shared_memory/enabled``: off, or a client on the same machine hands
+    over a payload of any size in shared memory, past ``max_message_size`` (Zenoh's
+    default: on)"""
 
     KEYS = {"max_message_bytes": "transport/link/rx/max_message_size",
             "accept_timeout_ms": "transport/unicast/accept_timeout",
             "accept_pending": "transport/unicast/accept_pending",
             "max_sessions": "transport/unicast/max_sessions",
-            "max_links": "transport/unicast/max_links"}
+            "max_links": "transport/unicast/max_links",
+            "shared_memory": "transport/shared_memory/enabled"}
 
     def apply(self, cfg) -> None:
         """Set every limit in the Zenoh config ``cfg``."""
         for f in fields(self):
-            cfg.insert_json5(self.KEYS[f.name], json.dumps(int(getattr(self, f.name))))
+            cfg.insert_json5(self.KEYS[f.name], json.dumps(getattr(self, f.name)))
 
     @classmethod
     def of(cls, cfg) -> TransportLimits:
         """The limits in force in the Zenoh config ``cfg``."""
-        return cls(**{f.name: int(json.loads(cfg.get_json(cls.KEYS[f.name])))
-                      for f in fields(cls)})
+        return cls(**{f.name: json.loads(cfg.get_json(cls.KEYS[f.name])) for f in fields(cls)})
 
     def line(self) -> str:
         return (f"messages <= {self.max_message_bytes / 1024:g} KiB, handshakes <= "
                 f"{self.accept_pending} for {self.accept_timeout_ms / 1000:g} s, sessions <= "
-                f"{self.max_sessions}")
+                f"{self.max_sessions}, shared memory {'on' if self.shared_memory else 'off'}")
 
 
 DEFAULT_LIMITS = TransportLimits()
@@ -245,11 +251,12 @@ class SessionCap:
     """At most ``cap`` sessions per user at once: the daemon's own limit, on top of Zenoh's
     global ``max_sessions`` (Zenoh has none per user).
 
-    A session's user is its link's authentication identifier (the user name of a
-    ``usrpwd`` login, the certificate of an mTLS client), or without one its remote
-    address. A link over the cap has its socket shut down (:func:`shutdown_socket`): the
-    session ends, the user's first ``cap`` sessions go on. ``on_refused(user, remote)`` is
-    told (the daemon logs it).
+    A session's user is its link's authentication identifier, or without one its remote
+    address. Zenoh (1.10) gives a link one with mutual TLS: the client certificate's common
+    name; a ``usrpwd`` login's user name is not exposed, so with ``rig-tls.json5`` (and
+    plain TCP) the cap is per client address. A link over the cap has its socket shut down
+    (:func:`shutdown_socket`): the session ends, the user's first ``cap`` sessions go on.
+    ``on_refused(user, remote)`` is told (the daemon logs it).
     """
 
     def __init__(self, cap: int, on_refused: Callable[[str, str], None] | None = None) -> None:

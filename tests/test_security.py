@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,7 @@ import zenoh
 from rig_watch import ACROSS, FIELD
 
 from shovel.config import CONFIG_DIR
+from shovel.daemon.bus import DEFAULT_LIMITS, TransportLimits
 from shovel.daemon.spawn import DaemonProcess, free_endpoint
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
@@ -167,8 +169,14 @@ def test_shipped_configs_parse_and_lock_down():
             if any(k.endswith(("/goal", "/field", "/cmd")) for k in rule["key_exprs"]):
                 assert rule["id"] in granted
             assert not any(k.endswith("/sim") or k.endswith("**") for k in rule["key_exprs"])
+        # the same transport limits as the built-in configuration (test_bus_limits.py
+        # shows them biting), shared memory off
+        assert TransportLimits.of(cfg) == DEFAULT_LIMITS
     for name in ("client-tls", "client-mtls"):
-        zenoh.Config.from_file(str(ZENOH_DIR / f"{name}.json5"))
+        cfg = zenoh.Config.from_file(str(ZENOH_DIR / f"{name}.json5"))
+        lim = TransportLimits.of(cfg)
+        assert lim.max_message_bytes == DEFAULT_LIMITS.max_message_bytes
+        assert lim.shared_memory is False
 
 
 def test_without_credentials_no_session(rig_tls):
@@ -261,3 +269,77 @@ def test_mtls_certificate_is_the_identity(rig_mtls, pki):
         assert r and r[0]["accepted"] is True, r
         assert alive(op) == 1
         assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+
+
+def test_a_connection_that_never_logs_in_is_closed_after_accept_timeout(rig_tls, pki):
+    """A connection that completes TLS but never logs in holds one of the accept_pending
+    handshake slots only for accept_timeout (Zenoh's default would be 10 s, 100 at once).
+    (A TCP connection that does not even start TLS is closed by Zenoh's own TLS handshake
+    timeout, 10 s, which no setting changes; it holds no handshake slot.)"""
+    import socket
+    import ssl
+
+    ctx = ssl.create_default_context(cafile=str(pki / "tls" / "ca.pem"))
+    s = ctx.wrap_socket(socket.create_connection(("127.0.0.1", rig_tls.port)),
+                        server_hostname="127.0.0.1")
+    s.settimeout(10)
+    t0 = time.monotonic()
+    assert s.recv(16) == b""
+    assert time.monotonic() - t0 < DEFAULT_LIMITS.accept_timeout_ms / 1000 + 1.5
+    s.close()
+
+
+@contextmanager
+def over_the_cap(rig: Rig, user: str, cap: int = 8):
+    """Open ``cap + 2`` sessions as ``user``, each subscribing to the state; yields how
+    many states each got in 2 s (~66 at 0.03 s a cycle), with the sessions still open."""
+    got: dict[int, list] = {}
+    sessions = []
+    try:
+        for k in range(cap + 2):
+            got[k] = []
+            try:
+                v = zenoh.open(rig.config(user))
+            except zenoh.ZError:
+                continue                         # refused outright: also a cut-off
+            sessions.append(v)
+            v.declare_subscriber(f"shovel/{RIG}/state",
+                                 lambda smp, k=k: got[k].append(smp.payload.to_bytes()))
+            time.sleep(0.2)
+        time.sleep(1.0)
+        start = {k: len(v) for k, v in got.items()}
+        time.sleep(2.0)   # a window after the last one opened: a cut-off session
+        #                   reconnects, and gets a few states before it is cut off again
+        yield [len(got[k]) - start[k] for k in sorted(got)]
+    finally:
+        for v in sessions:
+            v.close()
+
+
+def test_a_user_over_the_session_cap_is_cut_off_and_an_operator_still_stops(rig_mtls):
+    """With mutual TLS a session's user is its certificate: a viewer opening session after
+    session gets [bus] max_sessions_per_user (8) of them, the next ones are closed by the
+    daemon, and an operator still logs in and stops the rig (docs/security.md)."""
+    rig = rig_mtls
+    with zenoh.open(rig.config("viewer")) as first, \
+            over_the_cap(rig, "viewer", cap=7) as counts:
+        assert all(n > 40 for n in counts[:7]), counts       # with `first`, 8 watch
+        assert all(n < 20 for n in counts[7:]), counts       # the rest are cut off
+        assert len(watch_state(first, 0.3)) > 3              # the first one never was
+        with zenoh.open(rig.config("operator")) as op:       # same address, another user
+            assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
+            assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+
+
+def test_with_logins_the_session_cap_is_per_client_address(rig_tls):
+    """Zenoh does not tell the daemon a ``usrpwd`` login's user name, so with rig-tls.json5
+    the cap counts the sessions of one client address: 127.0.0.1 is cut off past 8, an
+    operator connecting from 127.0.0.2 gets in."""
+    rig = rig_tls
+    with over_the_cap(rig, "viewer") as counts:
+        assert all(n > 40 for n in counts[:8]) and all(n < 20 for n in counts[8:]), counts
+        cfg = rig.config("operator")
+        cfg.insert_json5("connect/endpoints",
+                         json.dumps([f"{rig.endpoint}#bind=127.0.0.2:0"]))
+        with zenoh.open(cfg) as op:
+            assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
