@@ -480,13 +480,23 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
     cfg_path.write_text(text)
     limits = TransportLimits(max_sessions=1000)
 
-    def subscribers(endpoint: str, key: str, n: int) -> list:
-        out = []
-        for _ in range(n):
-            z = zenoh.open(zenoh_config(None, [endpoint], "client"))
-            z.declare_subscriber(key, zenoh.handlers.RingChannel(1))   # no Python per sample
-            out.append(z)
-        return out
+    def subscribers(endpoint: str, key: str, n: int) -> subprocess.Popen:
+        """``n`` client sessions subscribed to ``key`` in a child process (as watchers are
+        other processes, on other machines); they close when its stdin does."""
+        code = ("import sys, zenoh\nfrom shovel.daemon.bus import zenoh_config\n"
+                f"s = [zenoh.open(zenoh_config(None, [{endpoint!r}], 'client')) "
+                f"for _ in range({n})]\n"
+                f"subs = [z.declare_subscriber({key!r}, zenoh.handlers.RingChannel(1)) "
+                "for z in s]\nprint('ready', flush=True)\nsys.stdin.read()\n"
+                "[z.close() for z in s]\n")
+        p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+        assert p.stdout.readline().strip() == "ready"
+        return p
+
+    def close(p: subprocess.Popen) -> None:
+        p.stdin.close()
+        p.wait(60)
 
     d = DaemonProcess(tmp / "logs", config=cfg_path).start()
     windows, direct = {}, {}
@@ -498,8 +508,7 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
             t0 = time.time_ns()
             time.sleep(window)
             windows[n] = (t0, time.time_ns())
-            for z in subs:
-                z.close()
+            close(subs)
             # the old way, measured here: a put with n sessions subscribed
             ep = free_endpoint()
             peer = zenoh.open(zenoh_config([ep], None, "peer", limits=limits))
@@ -515,8 +524,7 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
                 took.append((time.perf_counter() - t) * 1e3)
                 time.sleep(0.03)
             direct[n] = pct(took)
-            for z in subs:
-                z.close()
+            close(subs)
             peer.close()
     finally:
         d.terminate(60)
