@@ -207,13 +207,13 @@ class Daemon:
                 raise StartupFailed(f"cannot write the log in {self.s.log_dir}: "
                                     f"{e.strerror}") from None
             _say(f"logging to {path}")
-            self.planner.start()
-            try:
+            try:  # the bus before the planner: a port taken ends the start-up at once
                 self.bus.open()
             except ShovelError as e:  # one line on stderr, exit 2; systemd is told why
                 failed = True
                 self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
                 raise
+            self.planner.start()  # (no goal reaches it before the loop runs)
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
             _say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
