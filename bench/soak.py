@@ -21,7 +21,8 @@ rate, and whether the log holds every cycle the loop ran. Not part of the test s
 Scenarios of the log and the bus under pressure (docs/reliability.md, "The log and the bus
 under pressure"), each printing its own table:
 
-    python bench/soak.py --scenario flood            # refused 250 kB goals at 20/s, 150 s
+    python bench/soak.py --scenario flood            # refused 250 kB goals at 20/s, 150 s,
+                                                     # with the CPU hog (--no-hog: without)
     python bench/soak.py --scenario flood --kill     # ... and SIGKILL at the end
     python bench/soak.py --scenario fanout           # the state put with 0, 50, 300 sessions
     python bench/soak.py --scenario writer           # where the MCAP writer's time goes
@@ -414,23 +415,39 @@ def writer_profile(cycles: int, tmp: Path) -> dict:
                "fallback": False, "slack_active": False, "written": True}
     timing = {"t": 1234.5, "cycle": 1, "dt": 0.03, "lateness_ms": 0.05, "compute_ms": 2.1,
               "phases": state["timing"], "overruns": 0, "missed": 0}
-    recs = (state, command, timing)
+    rng = np.random.default_rng(0)
+
+    def vary(k: int) -> tuple[dict, dict, dict]:
+        """The records of cycle k, with changing numbers (as compressible as a run's)."""
+        u = rng.uniform(-1, 1, 2).tolist()
+        ph = {p: float(v) for p, v in zip(state["timing"], rng.gamma(2.0, 0.1, 10),
+                                            strict=True)}
+        st = {**state, "t": 1234.5 + 0.03 * k, "cycle": k,
+              "plane": (np.array([4.5, 30.25]) + rng.normal(0, 1e-3, 2)).tolist(),
+              "axes": {a: int(v) + k % 7 for a, v in state["axes"].items()},
+              "inputs": {**state["inputs"], "shoulder": u[0], "z": u[1]}, "timing": ph}
+        return (st, {**command, "t": st["t"], "cycle": k, "inputs": st["inputs"]},
+                {**timing, "t": st["t"], "cycle": k, "phases": ph,
+                 "lateness_ms": float(rng.gamma(2.0, 0.05)), "dt": 0.03 + rng.normal(0, 1e-4)})
+
+    batch = [vary(k) for k in range(cycles)]
 
     def per_cycle_us(fn, n: int = 3000) -> float:
+        """The encoding of a cycle's /command and /timing (its /state is encoded once, by
+        the loop, for the bus and the log alike, now as before)."""
         t0 = time.perf_counter()
-        for _ in range(n):
-            for r in recs:
-                fn(r)
+        for _, cmd, tim in batch[:n]:
+            fn(cmd)
+            fn(tim)
         return (time.perf_counter() - t0) / n * 1e6
 
     old_encode = per_cycle_us(lambda r: dumps(r).encode())
     new_encode = per_cycle_us(encode)
     log = McapLogger(tmp / "writer", flush_interval=0.25)
-    data = [encode(r) for r in recs]
-    for _ in range(cycles):     # queued first, then written as fast as the writer goes
-        log.log("/state", data[0])
-        log.log("/command", data[1])
-        log.log("/timing", data[2])
+    for st, cmd, tim in batch:   # queued first, then written as fast as the writer goes
+        log.log("/state", encode(st))
+        log.log("/command", cmd)
+        log.log("/timing", tim)
     t0 = time.perf_counter()
     log.start()
     log.flush(timeout=300)
@@ -448,10 +465,10 @@ def print_writer(r: dict) -> None:
     other = r["writer_wall_us"] - sum(w.values())
     rows = [
         ("machine", r["machine"]),
-        ("encode a cycle's 3 records: old (jsonio.dumps on the writer) / now (jsonio.encode "
-         "by the caller)", f"{r['encode_old_us']:.1f} / {r['encode_new_us']:.1f} us"),
-        ("writer per cycle: mcap add_message / chunk close (zstd, write) / fsync / the rest "
-         "(queue, bookkeeping)",
+        ("encode a cycle's /command and /timing: old (jsonio.dumps, on the writer) / now "
+         "(jsonio.encode, by the loop)", f"{r['encode_old_us']:.1f} / {r['encode_new_us']:.1f} us"),
+        ("writer per cycle: mcap add_message (chunks closed by size: zstd and write "
+         "included) / chunk closed by time / fsync / the rest (queue, bookkeeping)",
          f"{w['add']:.1f} / {w['chunk']:.1f} / {w['fsync']:.1f} / {other:.1f} us"),
         ("writer per cycle, wall", f"{r['writer_wall_us']:.1f} us "
                                    f"({r['writer_wall_us'] / 30000 * 100:.2f} % of a 30 ms cycle)"),
@@ -559,7 +576,7 @@ def pressure(args: argparse.Namespace) -> int:
               f"load {os.getloadavg()[0]:.2f} at the start"
     with tempfile.TemporaryDirectory(prefix="shovel-soak-") as tmp:
         if args.scenario == "flood":
-            r = flood(args.seconds, args.rate, args.kill, args.hog, Path(tmp))
+            r = flood(args.seconds, args.rate, args.kill, args.hog, Path(tmp))   # hog: as soak
         elif args.scenario == "writer":
             r = writer_profile(30_000, Path(tmp))
         else:
@@ -590,7 +607,6 @@ def main() -> int:
                     help="flood: how long (default 150)")
     ap.add_argument("--rate", type=float, default=20.0, help="flood: goals a second (20)")
     ap.add_argument("--kill", action="store_true", help="flood: end with SIGKILL")
-    ap.add_argument("--hog", action="store_true", help="flood: with the CPU hog")
     ap.add_argument("--sessions", type=int, nargs="+", default=[0, 50, 300],
                     help="fanout: subscriber session counts (default 0 50 300)")
     args = ap.parse_args()
