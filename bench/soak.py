@@ -333,10 +333,11 @@ def flood(seconds: float, rate: float, kill: bool, hog: bool, tmp: Path) -> dict
     files = sorted(log_dir.glob("*.mcap"), key=lambda p: (len(p.name), p.name))
     msgs, finalized = [], True
     for p in files:
-        log = read_log(p, {"/state", "/goal", "/log"})
+        log = read_log(p, {"/state", "/goal", "/log", "/timing"})
         finalized &= log.finalized
         msgs += log.messages
     cycles = [m.data["cycle"] for m in msgs if m.topic == "/state"]
+    phases = [m.data["phases"] for m in msgs if m.topic == "/timing"]
     refused = [m for m in msgs if m.topic == "/goal" and m.data.get("event") == "rejected"]
     closed = next((m.data for m in reversed(msgs)
                    if m.topic == "/log" and m.data.get("event") == "closed"), None)
@@ -354,6 +355,8 @@ def flood(seconds: float, rate: float, kill: bool, hog: bool, tmp: Path) -> dict
         "overruns": last["overruns"] - first["overruns"],
         "missed": last["missed"] - first["missed"],
         "max_log_lag_ms": seen["max_lag_ms"],
+        "log_phase_ms": pct([p.get("log", np.nan) for p in phases]),
+        "publish_phase_ms": pct([p.get("publish", np.nan) for p in phases]),
         "cycles_logged": len(cycles),
         "gaps": sum(b != a + 1 for a, b in zip(cycles, cycles[1:], strict=False)),
         "cycles_run": int(ran.group(1)) if ran and not kill else last["cycle"] + 1,
@@ -377,6 +380,9 @@ def print_flood(r: dict) -> None:
         ("resident memory before / max / after (MiB)",
          " / ".join(f"{m:.0f}" for m in r["rss_mb"])),
         ("overruns / missed slots during the flood", f"{r['overruns']} / {r['missed']}"),
+        ("the loop's log / publish phase p50 / p99 (ms)",
+         "{:.3f} / {:.3f}; {:.3f} / {:.3f}".format(*r["log_phase_ms"][:2],
+                                                 *r["publish_phase_ms"][:2])),
         ("writer lag, max (state log_lag_ms; closing record)",
          f"{r['max_log_lag_ms']:.1f} ms; " + (f"{1e3 * c['max_lag_s']:.1f} ms" if c else "-")),
         ("cycles logged / run (gaps), finalized",
