@@ -493,7 +493,7 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
     the old way)."""
     import zenoh
 
-    from shovel.daemon.bus import TransportLimits, zenoh_config
+    from shovel.daemon.bus import zenoh_config
     from shovel.daemon.spawn import free_endpoint
 
     cfg_path = bench_config(tmp, None)
@@ -501,7 +501,6 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
     text = text.replace("max_sessions = 32 ", "max_sessions = 1000 ")
     text = text.replace("max_sessions_per_user = 8 ", "max_sessions_per_user = 0 ")
     cfg_path.write_text(text)
-    limits = TransportLimits(max_sessions=1000)
 
     def subscribers(endpoint: str, key: str, n: int) -> subprocess.Popen:
         """``n`` client sessions subscribed to ``key`` in a child process (as watchers are
@@ -534,7 +533,9 @@ def fanout(counts: list[int], tmp: Path, window: float = 8.0) -> dict:
             close(subs)
             # the old way, measured here: a put with n sessions subscribed
             ep = free_endpoint()
-            peer = zenoh.open(zenoh_config([ep], None, "peer", limits=limits))
+            pcfg = zenoh_config([ep], None, "peer")
+            pcfg.insert_json5("transport/unicast/max_sessions", "1000")
+            peer = zenoh.open(pcfg)
             pub = peer.declare_publisher("bench/state",
                                          congestion_control=zenoh.CongestionControl.DROP,
                                          express=True)

@@ -95,6 +95,7 @@ def test_handshakes_are_bounded_in_number_and_time(rig):
     s.close()
     assert lim.accept_timeout_ms / 1000 - 0.3 < took < lim.accept_timeout_ms / 1000 + 1.5, took
     # no more than accept_pending wait at once: the rest are closed straight away
+    held = d.client()        # an operator's session, open before the flood
     idle = [socket.create_connection((host, int(port))) for _ in range(lim.accept_pending + 8)]
     time.sleep(0.5)
     closed = 0
@@ -117,6 +118,10 @@ def test_handshakes_are_bounded_in_number_and_time(rig):
     except zenoh.ZError:
         opened_during = True          # refused: that is the lock-out
     assert opened_during
+    # ... but not a session that is open already: it keeps commanding the rig
+    assert held.query("cmd", {"cmd": "stop"}, timeout=2)["accepted"]
+    assert held.query("cmd", {"cmd": "hold"}, timeout=2)["accepted"]
+    held.close()
     time.sleep(lim.accept_timeout_ms / 1000 + 0.5)
     with d.client() as c:
         assert c.alive()

@@ -6,6 +6,7 @@ and a daemon that cannot listen says why in one line, exits 2 and tells systemd.
 from __future__ import annotations
 
 import configparser
+import json
 import shutil
 import socket
 import subprocess
@@ -28,12 +29,23 @@ SHOVEL = [sys.executable, "-m", "shovel.daemon"]
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_fault_injection_exists_only_when_asked_for(tmp_path):
-    with DaemonProcess(tmp_path / "plain") as d, d.client() as c:
+    with DaemonProcess(tmp_path / "plain") as d, d.client() as c, d.client() as other:
         assert c.alive()
         assert c.query("cmd", {"cmd": "hold"})["accepted"]      # the rig answers ...
         with pytest.raises(NoDaemon):                           # ... but not on sim
             c.query("sim", {"inject": "solver", "cycles": 100}, timeout=1.5)
         assert c.query("cmd", {"cmd": "hold"})["mode"] == "idle"   # nothing was injected
+        # what docs/security.md says of the built-in configuration (no login, no ACL):
+        # any local client can publish a state the others take for the rig's
+        seen: list[dict] = []
+        other.subscribe("state", seen.append)
+        time.sleep(0.3)
+        forger = c.session.declare_publisher(f"shovel/{d.rig}/state")
+        for _ in range(10):
+            forger.put(json.dumps({"mode": "arrived", "forged": True}))
+            time.sleep(0.02)
+        time.sleep(0.3)
+        assert any(s.get("forged") for s in seen)
     # and a real driver refuses the flag (there is nothing to inject into)
     out = subprocess.run(SHOVEL + ["run", "--driver", "serial", "--allow-fault-injection",
                                    "--log-dir", str(tmp_path / "serial")],
