@@ -68,6 +68,7 @@ SCHEMAS: dict[str, dict] = {
             "timing": {**_AXES, "description": "phase durations, ms"},
             "overruns": {"type": "integer"},
             "goal": {"type": ["object", "null"]},
+            "log_lag_ms": {**_NUM, "description": "how far the log writer is behind, ms"},
         },
     },
     "/command": {
