@@ -143,8 +143,11 @@ def test_a_stalled_writer_is_a_fault_and_its_lag_is_in_the_state(tmp_path):
     lags = [s["log_lag_ms"] for s in states]
     assert lags[0] < 50 and max(lags) > 200 and lags == sorted(lags)
     assert loop.mode is Mode.FAULT and loop.lifecycle.fault_kind == "log_failed"
-    faulted = next(s for s in states if s["mode"] == "fault")
-    assert 190 <= faulted["log_lag_ms"] <= 200 + 1e3 * 3 * STEP
+    k = next(i for i, s in enumerate(states) if s["mode"] == "fault")
+    faulted = states[k]
+    # the fault came in the first cycle that saw the lag past the limit (each state's lag
+    # is taken a moment after the cycle's check: up to a step more on a loaded machine)
+    assert faulted["log_lag_ms"] >= 200 and states[k - 1]["log_lag_ms"] <= 200 + 1e3 * STEP
     assert all(u == 0.0 for u in faulted["inputs"].values())
     assert "behind" in log.failure and not log.reopen()
     log.start()
