@@ -32,7 +32,11 @@ The tree (codes in brackets)::
      │    ├── EncoderJump [encoder_jump]
      │    ├── AxisStalled [axis_stalled]
      │    ├── InvalidCommand [invalid_command]
-     │    └── FaultLatched [fault_latched]
+     │    ├── FaultLatched [fault_latched]
+     │    ├── StopFailed [stop_failed]
+     │    ├── MovedAfterStop [moved_after_stop]
+     │    ├── LinkTooSlow [link_too_slow]
+     │    └── HomingFailed [homing_failed]
      ├── IdentError
      │    ├── IdentRefused [ident_refused]
      │    ├── IdentAborted [ident_aborted]
@@ -211,6 +215,30 @@ class FaultLatched(DriverFault):
     """A write after a fault, before ``reset()``; outputs stay at zero."""
 
     code = "fault_latched"
+
+
+class StopFailed(DriverFault):
+    """A stop the hardware did not acknowledge, however often it was repeated."""
+
+    code = "stop_failed"
+
+
+class MovedAfterStop(DriverFault):
+    """An axis went on moving after an acknowledged stop (the stop did not take)."""
+
+    code = "moved_after_stop"
+
+
+class LinkTooSlow(DriverFault):
+    """The link, as measured, cannot sustain the loop's step for these axes."""
+
+    code = "link_too_slow"
+
+
+class HomingFailed(DriverFault):
+    """The homing procedure could not finish (an axis never came to rest at its stop)."""
+
+    code = "homing_failed"
 
 
 # -- identification (report ch. 3) --------------------------------------------------------

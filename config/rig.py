@@ -19,6 +19,7 @@ from typing import Any
 
 from shovel.config.errors import InvalidConfig
 from shovel.config.settings import (
+    DRIVER_TABLES,
     BusConfig,
     DaemonConfig,
     DriverConfig,
@@ -89,6 +90,10 @@ class AxisConfig:
     zero_counts: float = setting(0.0, number, cap=MAX_AXIS_VALUE)
     """the reading (counts) at which the engineering value is 0, e.g. the z axis's bottom
     end-stop, so that field coordinates read as height above it; 0"""
+    home_counts: int | None = setting(None, integer, lo=-int(MAX_AXIS_VALUE),
+                                      hi=int(MAX_AXIS_VALUE))
+    """counts where homing (``shovel cmd home``) leaves the axis; default 0, where the
+    RT100 reference's homing leaves it (always kept 50 counts inside the end-stops)"""
 
     def check(self, where: str) -> None:
         if not self.counts_min < self.counts_max:
@@ -180,6 +185,7 @@ def parse_config(data: dict, path: Path) -> RigConfig:
     for ax in plane:
         if ax not in axes:
             raise InvalidConfig(f"{where}: plane axis {ax!r} has no [axes.{ax}] table")
+    _check_driver_axes(t["driver"], axes, where)
     channels = data.get("driver", {}).get("can", {}).get("channels", {})
     refuse_unknown(channels, list(axes), f"{where}: [driver.can.channels]",
                    "axis name(s)")
@@ -191,6 +197,25 @@ def parse_config(data: dict, path: Path) -> RigConfig:
                      log=t["log"], bus=t["bus"], mpc=t["mpc"],
                      ident=ident_table(data.get("ident", {}), f"{where}: [ident]",
                                        tuple(axes)))
+
+
+def _check_driver_axes(driver: DriverConfig, axes: Mapping[str, AxisConfig],
+                       where: str) -> None:
+    """The controller drives every ``[axes.NAME]`` axis, so a back end's ``axes`` list
+    must name each of them, and nothing else (a missing one crashed the controller)."""
+    for kind in DRIVER_TABLES:
+        listed = getattr(driver.backend(kind), "axes", None)
+        if listed is None:
+            continue
+        missing = [a for a in axes if a not in listed]
+        unknown = [a for a in listed if a not in axes]
+        if missing or unknown:
+            why = (f"lacks {', '.join(missing)}" if missing else "") + \
+                ("; " if missing and unknown else "") + \
+                (f"names {', '.join(unknown)}, which has no [axes] table" if unknown else "")
+            raise InvalidConfig(f"{where}: [driver.{kind}] axes {why}: the controller drives "
+                                f"every configured axis ({', '.join(axes)}); list them all, "
+                                f"or leave axes out")
 
 
 def _project_path(config_path: Path, p: str) -> Path:

@@ -89,6 +89,10 @@ class SafetyConfig:
     """the |u| from which an axis must move; 0.25"""
     stall_counts: float = setting(3.0, positive, allow_zero=True)
     """counts; an axis whose counts span no more than this has not moved; 3"""
+    jog_max_counts: int = setting(400, integer, lo=1)
+    """counts; the longest jog (``Driver.jog``, ``shovel jog``); 400"""
+    jog_max_time_s: float = setting(10.0, positive, unit="s")
+    """s; the longest a jog may last; 10"""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -114,34 +118,53 @@ class LoopbackConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SerialConfig:
-    """``[driver.serial]``: the RT100's own boards over RS232 (drivers/rt100_serial.py)."""
+    """``[driver.serial]``: the RT100's own boards over RS232 (drivers/rt100_serial.py,
+    docs/drivers.md: the protocol and where each of its facts comes from)."""
 
     port: str | None = setting(None, text)
     """the serial device or any pyserial URL (``/dev/ttyUSB0``); needed to open"""
     axes: tuple[str, ...] | None = setting(None, strings)
-    """the axes to drive; default the plane axes"""
+    """the axes to drive; default every configured axis, plane axes first (the controller
+    drives every configured axis: a list without one of them is refused)"""
     controllers: Mapping[str, Any] | None = setting(None, _mapping)
     """``{axis: [board, controller]}`` over the RT100's wiring"""
     baudrate: int = setting(9600, integer, lo=1)
     """line speed, baud; the boards' 9600"""
     timeout_s: float = setting(0.05, positive, unit="s")
-    """s; a reply not here by then: the link is lost; 0.05"""
+    """s; a reply not here by then: the transaction failed (retried, then the link is
+    lost); 0.05"""
     turnaround_s: float = setting(0.002, positive, allow_zero=True, unit="s")
-    """s, the board's assumed reply latency (for the sustained rate only); 0.002"""
+    """s, the board's reply latency assumed before it is measured at open; 0.002"""
+    step: float | None = setting(None, positive, unit="s")
+    """s, the loop's and the MPC's step with this back end (the line cannot carry the
+    default 0.03 s; ``shovel run`` runs at it); default ``[rig] step``"""
+    strict_step: bool = setting(True, boolean)
+    """refuse a step shorter than the line sustains (as configured, and as measured at
+    open: ``link_too_slow``); false: a warning in the health and on stderr; true"""
     counts_per_s: Mapping[str, float] | None = setting(None, _mapping, value=number)
     """counts/s at ``u = 1`` per axis; default from the axis models (App. D)"""
     max_lead_counts: float | None = setting(None, positive, allow_zero=True)
-    """counts a set point may lead the measured position; default 3 x gain x step"""
-    stop_mode: str = setting("dead", text)
-    """what a stop sends: dead | ramp | free | free_off; dead"""
+    """counts a target may lead the measured position; default 3 x gain x step"""
+    stop_mode: str = setting("dead", choice, options=("dead", "ramp", "free"))
+    """what a stop sends: dead | ramp | free (mode 3 is not a stop: the reference sends it
+    to allow power before homing); dead"""
+    stop_attempts: int = setting(3, integer, lo=1, hi=20)
+    """a stop not acknowledged is repeated (the line resynchronised first) this many
+    times a board before ``stop_failed``; 3"""
+    stop_drift_counts: float = setting(25.0, positive)
+    """counts an axis may move after an acknowledged stop before ``moved_after_stop``; 25"""
     retries: int = setting(1, integer, lo=0)
-    """transactions retried (after flushing the line) on a protocol error; 1"""
+    """a garbled or unanswered transaction is retried this often (after the line is
+    resynchronised); 1"""
     parameters: Mapping[str, Mapping[str, int]] | None = setting(None, _mapping, value=_mapping)
     """``{axis: {PARAM: value}}`` written at open (``SPEED``, ``KP``, ...)"""
-    strict_step: bool = setting(True, boolean)
-    """refuse a loop step shorter than the line sustains; true"""
-    step: float | None = setting(None, positive, unit="s")
-    """s, the loop's step (writes come once a step); default ``[rig] step``"""
+    assume_homed: bool = setting(False, boolean)
+    """true: trust the counters at open (the boards stayed powered since a homing);
+    false: goals are refused until ``shovel cmd home``; false"""
+    home_timeout_s: float = setting(60.0, positive, unit="s")
+    """s an axis may take to come to rest at its end stop, or at its home count; 60"""
+    home_settle_s: float = setting(0.3, positive, allow_zero=True, unit="s")
+    """s after a manual drive before "not moving" counts (the motor must get going); 0.3"""
     safety: SafetyConfig = flat(SafetyConfig)
     """``[driver]``'s safety settings, overridden by any given here"""
 

@@ -27,7 +27,8 @@ from shovel.config.rig import RigConfig
 from shovel.config.settings import DaemonConfig, LogConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, decode_json
 from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
-from shovel.daemon.lifecycle import Lifecycle, Verdict
+from shovel.daemon.jobs import entry_field, parse_job_request, rig_for_driver
+from shovel.daemon.lifecycle import JOBS, Lifecycle, Verdict
 from shovel.daemon.logger import McapLogger
 from shovel.daemon.loop import ControlLoop
 from shovel.daemon.realtime import apply_realtime
@@ -135,6 +136,11 @@ class Daemon:
                     a: self.cfg.axes[a].to_counts(float(v))
                     for a, v in zip(self.cfg.plane, self.sim_start, strict=True)}
             self.driver = make_driver(self.cfg, self.driver_kind, **options)
+        step_cfg = rig_for_driver(self.cfg, self.driver)
+        if step_cfg.step != self.cfg.step:
+            _say(f"the {self.driver.kind} driver runs the loop at {step_cfg.step:g} s "
+                 f"([rig] step {self.cfg.step:g} s)")
+            self.cfg = step_cfg
         if self.controller is None:
             self.controller = make_controller(self.cfg)
         self.field = self._load_field()
@@ -208,6 +214,10 @@ class Daemon:
                 loop.start()
             except ShovelError as e:
                 raise StartupFailed(f"driver: {e.code}: {e.message}") from None
+            for w in self.driver.health().detail.get("warnings") or []:
+                _say(f"WARNING: {w}")
+            if not self.driver.homed:
+                _say("the rig is not homed: goals are refused until `shovel cmd home`")
             _say(f"ready: step {self.cfg.step:g} s, field {self.field.name!r}, "
                  f"mode {loop.mode.value}")
             self._quiet_gc()
@@ -309,7 +319,8 @@ class Daemon:
                                 **reply})
                 return reply
             start = prep["start"]
-            plan = self.planner.plan(field=field, start=np.asarray(start).tolist(),
+            plan = self.planner.plan(field=entry_field(field, start, self._travel),
+                                     start=np.asarray(start).tolist(),
                                      goal=req.target.tolist(),
                                      margin=self.s.daemon.margin,
                                      radius=self.s.daemon.radius if req.radius is None
@@ -370,11 +381,23 @@ class Daemon:
         return self._verdict(v, field=field.name)
 
     def _cmd(self, obj: Any) -> dict:
+        if isinstance(obj, dict) and obj.get("cmd") in JOBS:
+            return self._job_cmd(obj)
         if not isinstance(obj, dict) or not isinstance(obj.get("cmd"), str) or \
                 set(obj) - {"cmd"}:
             return {"accepted": False, "error": "invalid_request",
                     "reason": 'a command is {"cmd": "stop" | "hold" | "reset"}'}
         v = self.loop.request("cmd", cmd=obj["cmd"])
+        return self._verdict(v, mode=self.loop.mode.value)
+
+    def _job_cmd(self, obj: dict) -> dict:
+        """``{"cmd": "home"}``, or ``{"cmd": "jog", "axis": A, "distance": D, "seconds"?: S}``
+        (``D`` in the axis's units, signed; ``S`` default the longest a jog may last)."""
+        try:
+            args = parse_job_request(obj, self.cfg, self.driver)
+        except ShovelError as e:
+            return {"accepted": False, "error": "invalid_request", "reason": e.message}
+        v = self.loop.request(obj["cmd"], **args)
         return self._verdict(v, mode=self.loop.mode.value)
 
     def _sim(self, obj: Any) -> dict:

@@ -11,6 +11,7 @@
                          │        for settle_time
          stop (any mode but fault/starting) ─► stopped ── hold / reset / goal ─► idle / moving
          fault (any mode) ─► fault ── reset (driver recovered) ─► idle
+         home / jog (idle, arrived, stopped) ─► homing / jogging ── job done ─► idle
 
 ``idle`` and ``arrived`` hold position (the controller's hold), ``moving`` follows the
 accepted plan, ``starting``, ``stopped`` and ``fault`` put every output at zero. A goal
@@ -19,6 +20,11 @@ arrives when the controller's distance to the route's end stays within ``toleran
 seconds (so every subscriber sees it) before the daemon calls itself ``idle`` again,
 still holding the goal. A fault is left only by ``reset``, and only once the loop has
 re-opened the driver and read it (:meth:`Lifecycle.recovered`).
+
+``homing`` and ``jogging`` are the driver's own procedures (``Driver.home``, ``Driver.jog``,
+run by the loop one step a cycle): the loop's outputs are zero and the job drives the
+motors; a stop, a hold or a fault ends the job. Until the driver is homed (``homed``, kept
+by the loop from ``Driver.homed``) goals are refused with ``not_homed``.
 
 The loop owns the one :class:`Lifecycle` and calls it from the loop thread only.
 """
@@ -36,6 +42,8 @@ class Mode(StrEnum):
     ARRIVED = "arrived"
     STOPPED = "stopped"
     FAULT = "fault"
+    HOMING = "homing"
+    JOGGING = "jogging"
 
 
 class Action(StrEnum):
@@ -47,8 +55,12 @@ class Action(StrEnum):
 
 
 ACTIONS = {Mode.STARTING: Action.ZERO, Mode.IDLE: Action.HOLD, Mode.MOVING: Action.FOLLOW,
-           Mode.ARRIVED: Action.HOLD, Mode.STOPPED: Action.ZERO, Mode.FAULT: Action.ZERO}
+           Mode.ARRIVED: Action.HOLD, Mode.STOPPED: Action.ZERO, Mode.FAULT: Action.ZERO,
+           Mode.HOMING: Action.ZERO, Mode.JOGGING: Action.ZERO}
 COMMANDS = ("stop", "hold", "reset")
+#: the driver's procedures and the mode each runs in
+JOBS = {"home": Mode.HOMING, "jog": Mode.JOGGING}
+JOB_MODES = frozenset(JOBS.values())
 
 
 @dataclass(frozen=True)
@@ -89,6 +101,7 @@ class Lifecycle:
     since: float = 0.0
     goal_id: int | None = None
     fault_kind: str | None = None
+    homed: bool = True
     history: list[Transition] = field(default_factory=list)
     _within_since: float | None = None
 
@@ -120,6 +133,12 @@ class Lifecycle:
             return Verdict(False, "the daemon is starting", "not_ready")
         if self.mode is Mode.FAULT:
             return Verdict(False, f"in fault ({self.fault_kind}): send reset first", "fault")
+        if self.mode in JOB_MODES:
+            return Verdict(False, f"{self.mode.value}: wait for it to end, or send stop",
+                           "busy")
+        if not self.homed:
+            return Verdict(False, "the rig is not homed (its counters mean nothing since "
+                           "power-on): send `shovel cmd home` first", "not_homed")
         return Verdict(True, "ok")
 
     def start_goal(self, t: float, goal_id: int) -> Verdict:
@@ -179,6 +198,30 @@ class Lifecycle:
             return Verdict(False, f"nothing to reset (mode {m})", "not_faulted")
         return Verdict(False, f"unknown command {cmd[:40]!r}; one of {', '.join(COMMANDS)}",
                        "unknown_command")
+
+    def job_verdict(self, kind: str) -> Verdict:
+        """Whether the driver's procedure ``kind`` (``home``, ``jog``) may start now: from
+        idle, arrived or stopped (not while moving: stop or hold first)."""
+        m = self.mode
+        if m is Mode.STARTING:
+            return Verdict(False, "the daemon is starting", "not_ready")
+        if m is Mode.FAULT:
+            return Verdict(False, f"in fault ({self.fault_kind}): send reset first", "fault")
+        if m in JOB_MODES:
+            return Verdict(False, f"{m.value}: wait for it to end, or send stop", "busy")
+        if m is Mode.MOVING:
+            return Verdict(False, "moving to a goal: send stop or hold first", "busy")
+        return Verdict(True, "ok")
+
+    def start_job(self, t: float, kind: str) -> Transition:
+        """The driver's procedure ``kind`` started (after :meth:`job_verdict`)."""
+        return self._go(t, JOBS[kind], kind)
+
+    def job_done(self, t: float, cause: str) -> Transition:
+        """The procedure ended well: hold position."""
+        if self.mode not in JOB_MODES:
+            raise RuntimeError(f"job_done() in mode {self.mode}")
+        return self._go(t, Mode.IDLE, cause)
 
     def recovered(self, t: float) -> Transition:
         """The driver is back after a reset: hold position."""

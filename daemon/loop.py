@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode, Verdict
-from shovel.daemon.requests import serve_requests
+from shovel.daemon.requests import job_phase, job_write, serve_requests
 
 
 @dataclass
@@ -276,6 +276,8 @@ class ControlLoop:
         self.plane = np.zeros(len(self.plane_axes))
         self.hold_point: np.ndarray | None = None
         self.goal: dict | None = None
+        self.job = None                    # the driver's homing or jog in progress
+        self.job_state: dict | None = None  # its progress (the state's "job"), kept after it
         self.field = None
         self.faults = 0
         self.lateness = Percentiles()
@@ -326,6 +328,7 @@ class ControlLoop:
         self.controller.reset(counts)
         self._hold_at(self._measured_plane())
         t = self.clock()
+        self.lifecycle.homed = self.driver.homed
         self.lifecycle.ready(t)
         if self.notifier is not None:
             self.notifier.ready(self.status_line())
@@ -387,7 +390,10 @@ class ControlLoop:
     def _read(self, cy: Cycle) -> None:
         """Read the encoders (no I/O at all in fault: the link may be gone). A failed
         read, a reading outside the travel, an unhealthy driver or a log not being
-        written is the cycle's fault (entered after the requests)."""
+        written is the cycle's fault (entered after the requests). While the driver
+        homes or jogs, a step of that instead (:func:`~shovel.daemon.requests.job_phase`)."""
+        if job_phase(self, cy):
+            return
         if self.lifecycle.mode is Mode.FAULT:
             return
         try:
@@ -440,7 +446,9 @@ class ControlLoop:
 
     def _write(self, cy: Cycle) -> None:
         """Write the inputs, or zeros while the lifecycle says so (nothing at all in
-        fault); a failed write is a fault."""
+        fault, nothing while the driver homes or jogs); a failed write is a fault."""
+        if job_write(self, cy):
+            return
         lc = self.lifecycle
         if lc.mode is not Mode.FAULT:
             try:
@@ -582,7 +590,8 @@ class ControlLoop:
                 "status": getattr(step, "status", self.lifecycle.action.value),
                 "goal": dict(self.goal) if self.goal is not None else None,
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,
-                "faults": self.faults, "fault": self.lifecycle.fault_kind}
+                "faults": self.faults, "fault": self.lifecycle.fault_kind,
+                "homed": self.lifecycle.homed, "job": self.job_state}
 
     def healthy(self) -> bool:
         if self._overrun_streak >= self.max_overrun_streak:

@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from shovel.config.errors import Unsupported
-from shovel.daemon.lifecycle import Mode, Verdict
+from shovel.config.errors import DriverFault, Unsupported
+from shovel.daemon.lifecycle import JOB_MODES, Mode, Verdict
 
 if TYPE_CHECKING:
-    from shovel.daemon.loop import ControlLoop
+    from shovel.daemon.loop import ControlLoop, Cycle
 
 
 def serve_requests(loop: ControlLoop, t: float, limit: int = 8) -> None:
@@ -204,6 +204,132 @@ def clear_faults(loop: ControlLoop, t: float) -> Verdict:
     return Verdict(True, "injected faults cleared (a latched fault still needs reset)")
 
 
+# -- the driver's procedures: homing and jogging ----------------------------------------
+def home(loop: ControlLoop, t: float) -> Verdict:
+    """Start the driver's homing (``Driver.home``); the loop steps it once a cycle
+    (:func:`job_phase`), its progress in the state's ``job``."""
+    return _start_job(loop, t, "home", lambda: loop.driver.home())
+
+
+def jog(loop: ControlLoop, t: float, axis: str, counts: int, seconds: float) -> Verdict:
+    """Start a jog of ``axis`` by ``counts`` within ``seconds`` (``Driver.jog``: refused in
+    fault, before homing, beyond the soft end-stops or the jog limits)."""
+    return _start_job(loop, t, "jog", lambda: loop.driver.jog(axis, counts, seconds),
+                      f"{axis} {counts:+d} counts within {seconds:g} s")
+
+
+def _start_job(loop: ControlLoop, t: float, kind: str, begin: Callable[[], Any],
+               what: str = "") -> Verdict:
+    lc = loop.lifecycle
+    v = lc.job_verdict(kind)
+    if not v.accepted:
+        return v
+    try:
+        job = begin()
+    except Unsupported as e:
+        return Verdict(False, e.message, "unsupported")
+    except DriverFault as e:
+        return Verdict(False, e.message, e.code)
+    loop.job = job
+    loop.job_state = {"kind": kind, "status": "running", **job.progress}
+    lc.start_job(t, kind)
+    abandon_goal(loop, kind)
+    if loop.log is not None:
+        loop.log("/log", {"event": kind, "status": "started", "detail": what,
+                          "cycle": loop.cycle}, time.time_ns())
+    verb = "homing" if kind == "home" else "jogging"
+    return Verdict(True, f"{verb} {what or ', '.join(loop.axes)} (progress in the state's "
+                   f"job; stop ends it)")
+
+
+def job_phase(loop: ControlLoop, cy: Cycle) -> bool:
+    """The read phase while a job runs (one step of it instead of a read) or in fault (the
+    driver's watch of the stopped rig); True if the cycle's read is done."""
+    lc, drv = loop.lifecycle, loop.driver
+    lc.homed = drv.homed
+    if lc.mode is Mode.FAULT:
+        if loop.job is not None:
+            _end_job(loop, "cancelled", f"fault: {lc.fault_kind}")
+        found = drv.watch()
+        if found is not None:
+            _fault_again(loop, cy.woke, found)
+        return True
+    job = loop.job
+    if job is None or lc.mode not in JOB_MODES:
+        return False
+    try:
+        progress = job.step()
+    except DriverFault as e:
+        _end_job(loop, "failed", e.message, error=e.code)
+        cy.fault = (e.code, e.message)
+        return True
+    loop.job_state = {"kind": job.kind, "status": "running", **progress}
+    loop.counts.update({a: int(v) for a, v in (progress.get("counts") or {}).items()})
+    if not job.done:
+        return True
+    _end_job(loop, "done", "")
+    lc.homed = drv.homed
+    try:
+        reading = drv.read()
+    except Exception as e:  # noqa: BLE001 - the cycle's fault, entered after the requests
+        cy.fault = (getattr(e, "code", type(e).__name__), str(e))
+        return True
+    loop._last_read_t = None
+    cy.dt = loop._take_reading(reading)
+    cy.fault = loop._check_reading()
+    if cy.fault is None:
+        resume(loop)
+        lc.job_done(cy.woke, f"{job.kind} done")
+    return True
+
+
+def job_write(loop: ControlLoop, cy: Cycle) -> bool:
+    """The write phase while a job runs (nothing: the job drives the motors); a job the
+    lifecycle has left (a stop, a hold) is ended with the driver's stop, and a hold starts
+    from where the rig is. True if the cycle's write is done."""
+    if loop.job is None:
+        return False
+    lc = loop.lifecycle
+    if lc.mode in JOB_MODES:
+        return True
+    _end_job(loop, "cancelled", f"{lc.mode.value}")
+    cy.inputs = loop._zero
+    try:
+        loop.driver.stop()
+    except Exception as e:  # noqa: BLE001
+        loop._fault(cy.woke, getattr(e, "code", type(e).__name__), str(e))
+        return True
+    if lc.mode is Mode.IDLE:
+        resume(loop)
+    return True
+
+
+def _end_job(loop: ControlLoop, status: str, reason: str, **extra: Any) -> None:
+    job, loop.job = loop.job, None
+    state = dict(loop.job_state or {"kind": getattr(job, "kind", None)})
+    state.update(status=status, **({"reason": reason} if reason else {}), **extra)
+    loop.job_state = state
+    if loop.log is not None:
+        loop.log("/log", {"event": state.get("kind"), "status": status, "reason": reason,
+                          "cycle": loop.cycle, **extra}, time.time_ns())
+
+
+def _fault_again(loop: ControlLoop, t: float, fault: DriverFault) -> None:
+    """A new fault found while in fault (the rig moved after the stop): its own record on
+    the fault topic and in the log, and the lifecycle's fault kind."""
+    from shovel.daemon.loop import _encode
+
+    loop.lifecycle.fault_kind = fault.code
+    loop.faults += 1
+    record = _encode({"t": t, "cycle": loop.cycle, "kind": fault.code,
+                      "message": fault.message, "mode": Mode.FAULT.value,
+                      "axes": dict(loop.counts), "plane": loop.plane.tolist()})
+    if loop.publish_fault is not None:
+        loop.publish_fault(record)
+    if loop.log is not None:
+        loop.log("/fault", record, time.time_ns())
+
+
 #: request kind → handler
 HANDLERS: dict[str, Callable[..., Any]] = {
     "cmd": cmd,
@@ -213,4 +339,6 @@ HANDLERS: dict[str, Callable[..., Any]] = {
     "snapshot": snapshot,
     "inject": inject,
     "clear_faults": clear_faults,
+    "home": home,
+    "jog": jog,
 }

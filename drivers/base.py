@@ -23,7 +23,11 @@ apply the same safety to all of them (DESIGN.md: encoder ranges end-stop to end-
   :class:`FaultLatched`) until :meth:`SafeDriver.reset` or a fresh ``open``.
 
 Back ends implement ``_open``, ``_read``, ``_write``, ``_stop``, ``_close`` (and may
-override ``_now`` for a simulated clock and ``_detail`` for their health figures).
+override ``_now`` for a simulated clock and ``_detail`` for their health figures). A back
+end that can home or jog its axes gives the procedure as a generator (``_home_steps``,
+``_jog_steps``): each ``next`` does a bounded amount of I/O and yields its progress, so the
+daemon's loop runs it one step a cycle on its own thread (:class:`DriverJob`) and the line
+never has two users.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Generator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +47,7 @@ from shovel.config.errors import (
     InvalidCommand,
     InvalidConfig,
     LinkLost,
+    MovedAfterStop,
     NotOpen,
     ProtocolError,
     StaleReading,
@@ -84,6 +89,14 @@ class Driver(ABC):
     * fault injection — :attr:`injectable` names the faults :meth:`inject` can cause;
       by default none, and :meth:`inject` / :meth:`clear_faults` raise
       :class:`Unsupported` (:meth:`injected` lists nothing).
+    * homing — :attr:`homed` says whether the counts mean positions (by default True:
+      absolute encoders need no homing); :meth:`home` starts the homing procedure as a
+      :class:`DriverJob`; by default it raises :class:`Unsupported`.
+    * jogging — :meth:`jog` drives one axis by hand (bounded in distance and time) as a
+      :class:`DriverJob`; by default it raises :class:`Unsupported`.
+    * watching a stopped rig — :meth:`watch`, called while the outputs are held at zero
+      (a stop, a fault), returns a new fault if the rig moves after a stop; by default it
+      checks nothing and returns None.
     """
 
     #: the back end's registry name (``loopback``, ``serial``, ``can``), for health and logs
@@ -156,6 +169,26 @@ class Driver(ABC):
         """The injected faults in force (none without fault injection)."""
         return []
 
+    # -- optional: homing, jogging, watching a stopped rig -----------------------------
+    @property
+    def homed(self) -> bool:
+        """True when the counts mean positions (absolute encoders, or homed since power-on)."""
+        return True
+
+    def home(self) -> DriverJob:
+        """Start homing every axis; the returned job is stepped once a cycle."""
+        raise Unsupported(f"{type(self).__name__}: this driver has no homing (its encoders "
+                          f"are absolute)")
+
+    def jog(self, axis: str, counts: int, seconds: float) -> DriverJob:
+        """Start driving ``axis`` by hand ``counts`` (signed) within ``seconds``."""
+        raise Unsupported(f"{type(self).__name__}: this driver cannot jog")
+
+    def watch(self) -> DriverFault | None:
+        """While the outputs are held at zero: a fault of its own (latched) if the rig moves
+        after a stop; None otherwise."""
+        return None
+
     def __enter__(self) -> Driver:
         self.open()
         return self
@@ -165,6 +198,62 @@ class Driver(ABC):
             self.stop()
         finally:
             self.close()
+
+
+class DriverJob:
+    """A bounded procedure of a driver (homing, a jog), advanced by :meth:`step`.
+
+    The daemon's loop calls :meth:`step` once a cycle instead of ``read``/``write`` while
+    the job runs; each step does a bounded amount of I/O and returns the progress (a JSON
+    object: ``phase``, ``axis``, ``counts`` read, ...). A failure latches in the driver
+    like any fault (its outputs stopped) and is raised from :meth:`step`.
+    """
+
+    def __init__(self, driver: SafeDriver, kind: str,
+                 steps: Generator[dict, None, dict | None]) -> None:
+        self.driver = driver
+        self.kind = kind
+        self._steps = steps
+        self.done = False
+        self.cancelled = False
+        self.progress: dict = {"phase": "starting"}
+        self.t0 = driver._now()
+
+    def step(self) -> dict:
+        """Advance by one step; the progress. Raises the :class:`DriverFault` it ends in."""
+        if self.done or self.cancelled:
+            return self.progress
+        d = self.driver
+        try:
+            self.progress = dict(next(self._steps))
+        except StopIteration as e:
+            self.done = True
+            self.progress = dict(e.value or self.progress, phase="done")
+            d._job_finished(self)
+        except DriverFault as e:
+            self.cancelled = True
+            d._job = None
+            d._trip(e)
+        except Exception as e:  # noqa: BLE001 - any I/O error of a back end is a lost link
+            self.cancelled = True
+            d._job = None
+            d._trip(LinkLost(f"{d.kind} driver: {self.kind} failed: {e}"))
+        self.progress["elapsed"] = round(d._now() - self.t0, 3)
+        return self.progress
+
+    def cancel(self) -> None:
+        """End the job where it is (the driver's stop follows)."""
+        if not self.done and not self.cancelled:
+            self.cancelled = True
+            self._steps.close()
+
+
+def home_counts(cfg: RigConfig, axis: str, inset: int = 50) -> int:
+    """Where homing leaves ``axis``: its ``[axes.NAME] home_counts``, default 0 (where the
+    RT100 reference's homing leaves every axis), moved ``inset`` counts inside its ends."""
+    ax = cfg.axes[axis]
+    target = 0 if ax.home_counts is None else ax.home_counts
+    return int(min(ax.counts_max - inset, max(ax.counts_min + inset, target)))
 
 
 @dataclass(frozen=True)
@@ -230,6 +319,8 @@ class SafeDriver(Driver):
         self.reads = 0
         self.writes = 0
         self.faults = 0
+        self._job: DriverJob | None = None
+        self._homed = not self._needs_homing()
 
     # -- the back end's part ----------------------------------------------------------
     @abstractmethod
@@ -255,6 +346,24 @@ class SafeDriver(Driver):
 
     def _detail(self) -> dict:
         return {}
+
+    def _needs_homing(self) -> bool:
+        """True if the counts mean nothing until :meth:`home` (a counter, not an absolute
+        encoder); default False."""
+        return False
+
+    def _home_steps(self) -> Generator[dict, None, dict | None]:
+        """The homing procedure, one bounded step a ``next``; default: none."""
+        raise Unsupported(f"{type(self).__name__}: this driver has no homing")
+
+    def _jog_steps(self, axis: str, counts: int,
+                   seconds: float) -> Generator[dict, None, dict | None]:
+        """Drive ``axis`` by hand ``counts`` within ``seconds``; default: none."""
+        raise Unsupported(f"{type(self).__name__}: this driver cannot jog")
+
+    def _watch(self) -> DriverFault | None:
+        """The back end's check that a stopped rig stays at rest; default: none."""
+        return None
 
     # -- the public, safe interface ---------------------------------------------------
     def open(self) -> None:
@@ -319,7 +428,9 @@ class SafeDriver(Driver):
         return dict(safe)
 
     def stop(self) -> None:
-        """Zero every output (the safe state); a failure to do so is a fault."""
+        """Zero every output (the safe state), ending a running job; a failure to do so is
+        a fault."""
+        self._cancel_job()
         self.outputs = {a: 0.0 for a in self.axes}
         self._stall.clear()
         if not self.is_open:
@@ -341,6 +452,7 @@ class SafeDriver(Driver):
         return self.read()
 
     def close(self) -> None:
+        self._cancel_job()
         if not self.is_open:
             return
         self.is_open = False
@@ -352,7 +464,8 @@ class SafeDriver(Driver):
         detail = {"kind": self.kind, "open": self.is_open, "axes": list(self.axes),
                   "reads": self.reads, "writes": self.writes, "faults": self.faults,
                   "outputs": dict(self.outputs), "end_stops": dict(self.limited),
-                  "min_step": self.min_step()}
+                  "min_step": self.min_step(), "homed": self._homed,
+                  "job": None if self._job is None else self._job.kind}
         if self.last_reading is not None:
             detail["last_reading_age"] = self._now() - self.last_reading.t
         if f is not None:
@@ -367,9 +480,97 @@ class SafeDriver(Driver):
         """The latched fault, if any."""
         return self._fault
 
+    # -- homing, jogging, watching ----------------------------------------------------
+    @property
+    def homed(self) -> bool:
+        return self._homed
+
+    @property
+    def job(self) -> DriverJob | None:
+        """The homing or jog in progress, if any."""
+        return self._job
+
+    def _job_start(self, kind: str) -> None:
+        if not self.is_open:
+            raise NotOpen(f"{self.kind} driver: {kind} before open")
+        if self._fault is not None:
+            raise FaultLatched(f"{self.kind} driver: no {kind} in fault ({self._fault.code}: "
+                               f"{self._fault.message}); reset() first")
+        if self._job is not None:
+            raise FaultLatched(f"{self.kind} driver: a {self._job.kind} is in progress")
+
+    def home(self) -> DriverJob:
+        """Start homing (:meth:`_home_steps`); step the job once a cycle until ``done``."""
+        self._job_start("home")
+        self._job = DriverJob(self, "home", self._home_steps())
+        return self._job
+
+    def jog(self, axis: str, counts: int, seconds: float) -> DriverJob:
+        """Start a jog: ``axis`` driven by hand ``counts`` (signed, at most
+        ``jog_max_counts``) within ``seconds`` (at most ``jog_max_time_s``), never past the
+        soft end-stops; refused in fault, before homing and while a job runs."""
+        self._job_start("jog")
+        s = self.safety
+        if axis not in self.limits:
+            raise InvalidCommand(f"{self.kind} driver: no axis {axis!r} (has "
+                                 f"{', '.join(self.axes)})", axis=str(axis))
+        if not self._homed:
+            raise InvalidCommand(f"{self.kind} driver: not homed: the travel of {axis} is "
+                                 f"unknown until home()", axis=axis)
+        counts = int(counts)
+        if counts == 0 or abs(counts) > s.jog_max_counts:
+            raise InvalidCommand(f"{self.kind} driver: a jog is 1 .. {s.jog_max_counts} "
+                                 f"counts, got {counts}", axis=axis)
+        if not 0 < float(seconds) <= s.jog_max_time_s:
+            raise InvalidCommand(f"{self.kind} driver: a jog lasts at most "
+                                 f"{s.jog_max_time_s:g} s, got {seconds}", axis=axis)
+        here = (self.last_reading or self.read()).counts[axis]
+        lim, m = self.limits[axis], s.soft_margin_counts
+        end = here + counts
+        if not lim.counts_min + m <= end <= lim.counts_max - m:
+            raise InvalidCommand(f"{self.kind} driver: a jog of {axis} to {end} counts leaves "
+                                 f"its travel [{lim.counts_min + m}, {lim.counts_max - m}] "
+                                 f"(soft end-stops)", axis=axis)
+        self.outputs = {a: 0.0 for a in self.axes}
+        self._job = DriverJob(self, "jog", self._jog_steps(axis, counts, float(seconds)))
+        return self._job
+
+    def _job_finished(self, job: DriverJob) -> None:
+        """A job ended well: readings start afresh (homing redefined the counts)."""
+        self._job = None
+        self.last_reading = None
+        self._stall.clear()
+        if job.kind == "home":
+            self._homed = True
+
+    def _cancel_job(self) -> None:
+        job, self._job = self._job, None
+        if job is not None:
+            job.cancel()
+            self.last_reading = None
+            self._stall.clear()
+
+    def watch(self) -> DriverFault | None:
+        """While the outputs are held at zero (a stop, a fault): the back end's check that
+        the rig stays at rest (:meth:`_watch`); a new fault it finds is latched and
+        returned (once)."""
+        if not self.is_open or self._job is not None \
+                or any(v != 0.0 for v in self.outputs.values()):
+            return None
+        try:
+            found = self._watch()
+        except Exception:  # noqa: BLE001 - a watch never raises; the fault it looks for does
+            return None
+        if found is None or isinstance(self._fault, MovedAfterStop):
+            return None
+        self._fault = found
+        self.faults += 1
+        return found
+
     # -- the safety layer -------------------------------------------------------------
     def _trip(self, fault: DriverFault, stop: bool = True) -> None:
-        """Zero the outputs, latch ``fault`` and raise it."""
+        """Zero the outputs, end a running job, latch ``fault`` and raise it."""
+        self._cancel_job()
         self.outputs = {a: 0.0 for a in self.axes}
         self._stall.clear()
         self.faults += 1

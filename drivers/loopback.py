@@ -9,11 +9,11 @@ tests), with injectable faults.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Generator, Mapping
 from typing import TYPE_CHECKING, Any
 
-from shovel.config.errors import InvalidConfig, LinkLost
-from shovel.drivers.base import Reading, SafeDriver, driver_settings
+from shovel.config.errors import AxisStalled, HomingFailed, InvalidConfig, LinkLost
+from shovel.drivers.base import Reading, SafeDriver, driver_settings, home_counts
 from shovel.planning.control.models import AxisModel
 from shovel.planning.control.plant import LoopbackPlant
 
@@ -22,11 +22,23 @@ if TYPE_CHECKING:
 
 
 FAULTS = ("stale", "disconnect", "jump", "stuck")
+#: the simulated drive's input while jogging, and at most while homing with its gain
+JOB_COMMAND = 0.5
+HOME_COMMAND = 1.0
+HOME_GAIN = 0.03          # input per count of error
+HOME_TIMEOUT_S = 120.0
 
 
 class LoopbackDriver(SafeDriver):
     """The simulated rig behind the driver interface (every optional capability of
-    :class:`~shovel.drivers.base.Driver`: a stepped clock, fault injection).
+    :class:`~shovel.drivers.base.Driver`: a stepped clock, fault injection, homing and
+    jogging).
+
+    The simulated encoders are absolute (``homed`` from the start), so homing needs no end
+    stops here: it drives every axis to where the real rig's homing leaves it
+    (``[axes.NAME] home_counts``), the first of the RT100's homing order (z) last, so a
+    simulated run sees the same pose after ``shovel cmd home``. A jog drives its axis at
+    ``u = ±0.5`` until the distance is covered (or the time is up, or a soft end-stop).
 
     Parameters
     ----------
@@ -147,6 +159,73 @@ class LoopbackDriver(SafeDriver):
     def _detail(self) -> dict:
         return {"clock": self.clock, "plant_t": self.plant.t,
                 "injected": self.injected()}
+
+    # -- homing and jogging (simulated: the plant driven directly) ---------------------
+    def _drive(self, u: Mapping[str, float]) -> dict[str, int]:
+        """Hold ``u`` on the plant from now; the counts now."""
+        self._sync()
+        if self._disconnected:
+            raise LinkLost("loopback driver: connection lost (injected)")
+        self._u = {a: float(u.get(a, 0.0)) for a in self.axes}
+        return self.plant.counts()
+
+    def _home_steps(self) -> Generator[dict, None, dict]:
+        from shovel.drivers.rt100_protocol import HOME_ORDER
+
+        order = [a for a in HOME_ORDER if a in self.axes] + \
+            [a for a in self.axes if a not in HOME_ORDER]
+        targets = {a: home_counts(self.cfg, a) for a in self.axes}
+        phases = [order[1:], order[:1]] if len(order) > 1 else [order]
+        t0, last = self._now(), None
+        for group in phases:
+            while True:
+                counts = self._drive({})
+                err = {a: targets[a] - counts[a] for a in group}
+                if all(abs(e) <= 1 for e in err.values()) and counts == last:
+                    break
+                if self._now() - t0 > HOME_TIMEOUT_S:
+                    raise HomingFailed(f"loopback driver: {', '.join(group)} not home within "
+                                       f"{HOME_TIMEOUT_S:g} s")
+                last = counts
+                self._drive({a: max(-HOME_COMMAND, min(HOME_COMMAND, HOME_GAIN * e))
+                             for a, e in err.items()})
+                yield {"phase": "to_home", "axis": group[0], "order": order,
+                       "counts": counts, "target": {a: targets[a] for a in group}}
+        counts = self._drive({})
+        return {"phase": "done", "order": order, "counts": counts}
+
+    def _jog_steps(self, axis: str, counts: int, seconds: float
+                   ) -> Generator[dict, None, dict]:
+        sign = 1 if counts > 0 else -1
+        lim, m = self.limits[axis], self.safety.soft_margin_counts
+        start = self._drive({})[axis]
+        end, t0 = start + counts, self._now()
+        best, best_t, prev, ended = start, t0, start, None
+        pos = start
+        try:
+            while True:
+                pos = self._drive({axis: sign * JOB_COMMAND})[axis]
+                t = self._now()
+                if (end - pos) * sign <= abs(pos - prev) / 2:
+                    ended = "distance"
+                elif (sign > 0 and pos >= lim.counts_max - m) or \
+                        (sign < 0 and pos <= lim.counts_min + m):
+                    ended = "end stop"
+                elif t - t0 >= seconds:
+                    ended = "time"
+                elif (pos - best) * sign > self.safety.stall_counts:
+                    best, best_t = pos, t
+                elif t - best_t > max(0.5, self.safety.stall_time_s):
+                    raise AxisStalled(f"loopback driver: {axis} did not move while jogging",
+                                      axis=axis)
+                if ended:
+                    break
+                prev = pos
+                yield {"phase": "jogging", "axis": axis, "counts": {axis: pos}, "target": end}
+        finally:
+            self._u = {a: 0.0 for a in self.axes}
+        return {"phase": "done", "axis": axis, "counts": {axis: pos}, "target": end,
+                "moved": pos - start, "ended_by": ended}
 
     # -- fault injection (tests) ------------------------------------------------------
     def inject(self, fault: str, axis: str | None = None, **params: Any) -> None:

@@ -1,35 +1,71 @@
 """The original RT100 controller boards over RS232 (pyserial), report ch. 2.
 
-The servo loops run on the boards, so over serial the controller cannot send amplifier
-voltages: this driver turns each normalized command ``u`` (the MPC's amplifier input)
-into a position set point by integrating it as a velocity,
+The boards run the servo loops and their own trajectories, so over serial the controller
+cannot send amplifier voltages: this driver turns each normalized command ``u`` (the MPC's
+amplifier input) into a position target by integrating it as a velocity,
 
-    sp[k] = sp[k-1] + u[k] * g * T,
+    sp[k] = sp[k-1] + u[k] * g * dt,
 
 where ``g`` is the axis's velocity gain at ``u = 1`` (from the App. D model: about 77
-counts/s for the shoulder, 79 for z) and ``T`` the loop's step. The board's servo then
-moves the axis at about the velocity the MPC's model predicts for ``u``. The set point
-never leads the measured position by more than ``max_lead_counts`` (no wind-up when an
-axis is held back) and never leaves the soft end-stop range. ``u = 0`` holds position.
+counts/s for the shoulder, 79 for z) and ``dt`` the time since the last write (about the
+loop's step). Each cycle a changed target is sent as a **move**, NEW_POSITION and start
+(``rt100_protocol``: the reference's ``numeric`` and ``start``); the board's trajectory then
+moves the axis at about the velocity the MPC's model predicts for ``u``. A target never
+leads the measured position by more than ``max_lead_counts`` and never leaves the soft
+end-stops; ``u = 0`` sends nothing (the board finishes its last target); a write of zeros
+after a move **stops** the boards.
 
-One cycle is a position write and a position read per axis, 8 bytes an axis
-(:func:`~shovel.drivers.rt100_protocol.serial_rate`); at 9600 baud the loop's step must
-be at least :meth:`RT100SerialDriver.min_step` (the driver refuses a shorter ``[rig] step``
-unless ``strict_step = false``).
+The line has one user, the daemon's loop thread. Every transaction's reply is checked; a
+timeout or a garbled reply marks the line dirty, and before anything else is sent it is
+resynchronised: the line left to settle, two ``0x00`` bytes end any frame a board may be
+waiting on, the board selected again — so a stop is never taken as the arguments of a
+half-received frame. A stop goes to both boards and is repeated (resynchronised first)
+until each acknowledges it; an axis that moves after an acknowledged stop is a fault of its
+own (``moved_after_stop``), found by the reads of a stopped loop and by :meth:`watch` in
+fault. ``reset()`` closes and reopens the port (a USB adapter put back is a new device).
+
+The counters mean nothing at power-on: homing (:meth:`home`, the reference's procedure)
+defines them at the end stops; until then ``homed`` is False (the daemon refuses goals).
+At open the board's turnaround is measured and the step the line sustains for these axes
+(:func:`~shovel.drivers.rt100_protocol.serial_rate`) compared with the loop's: a step the
+link cannot carry is refused (``link_too_slow``).
 """
 
 from __future__ import annotations
 
+import statistics
 import time
-from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Generator, Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from shovel.config.errors import InvalidConfig, LinkLost, ProtocolError
+from shovel.config.errors import (
+    AxisStalled,
+    DriverFault,
+    EncoderJump,
+    HomingFailed,
+    InvalidConfig,
+    LinkLost,
+    LinkTooSlow,
+    MovedAfterStop,
+    ProtocolError,
+    StopFailed,
+)
 from shovel.drivers import rt100_protocol as proto
-from shovel.drivers.base import Reading, SafeDriver, driver_settings
+from shovel.drivers.base import Reading, SafeDriver, driver_settings, home_counts
 
 if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
+
+T = TypeVar("T")
+
+
+class _NoReply(LinkLost):
+    """A transaction not answered within the timeout (the port itself still works)."""
+
+
+def default_axes(cfg: RigConfig) -> tuple[str, ...]:
+    """Every configured axis, plane axes first (the controller drives them all)."""
+    return tuple(cfg.plane) + tuple(a for a in cfg.axes if a not in cfg.plane)
 
 
 class RT100SerialDriver(SafeDriver):
@@ -42,54 +78,51 @@ class RT100SerialDriver(SafeDriver):
         (:class:`~shovel.config.settings.SerialConfig`).
     **options
         Any setting of ``[driver.serial]``, over the configured one: ``port`` (the serial
-        device, ``/dev/ttyUSB0``, or any pyserial URL); ``axes`` (default the plane axes;
-        each needs a controller); ``controllers`` (``{axis: [board, controller]}`` over
-        :data:`~rt100_protocol.CONTROLLERS`); ``baudrate``, ``timeout_s``, ``turnaround_s``
-        (line speed; how long to wait for a reply; the board's assumed reply latency, for
-        the sustained rate only); ``counts_per_s`` (``{axis: g}`` velocity at ``u = 1``,
-        default from the axis models); ``max_lead_counts`` (how far a set point may run
-        ahead of the measured position, default ``3 g T``); ``stop_mode`` (``"dead"``,
-        ``"ramp"``, ``"free"`` or ``"free_off"``: what stop sends); ``retries``
-        (transactions retried, after flushing the line, on a protocol error);
-        ``parameters`` (``{axis: {PARAM: value}}`` written at open, e.g. ``SPEED``,
-        ``KP``); ``strict_step`` (refuse a loop step shorter than :meth:`min_step`);
-        ``step`` (the loop's step ``T``, default ``[rig] step``: writes are expected once
-        a step); the safety settings.
+        device or any pyserial URL); ``axes`` (default every configured axis);
+        ``controllers`` (``{axis: [board, controller]}`` over
+        :data:`~rt100_protocol.CONTROLLERS`); ``baudrate``, ``timeout_s``,
+        ``turnaround_s`` (the board's latency until measured at open); ``step`` (the
+        loop's step with this back end), ``strict_step``; ``counts_per_s``,
+        ``max_lead_counts``; ``stop_mode``, ``stop_attempts``, ``stop_drift_counts``;
+        ``retries``; ``parameters`` (``{axis: {PARAM: value}}`` written at open);
+        ``assume_homed``, ``home_timeout_s``, ``home_settle_s``; the safety settings.
     """
 
     def __init__(self, cfg: RigConfig, **options: Any) -> None:
         s = driver_settings(cfg, "serial", **options)
         where = f"{cfg.path}: [driver.serial]"
-        super().__init__(cfg, tuple(s.axes or cfg.plane), "serial", s.safety)
+        self.assume_homed = bool(s.assume_homed)
+        super().__init__(cfg, tuple(s.axes or default_axes(cfg)), "serial", s.safety)
         ctrls = {**proto.CONTROLLERS, **{k: tuple(v) if isinstance(v, list | tuple) else (v,)
                                          for k, v in (s.controllers or {}).items()}}
         missing = [a for a in self.axes if a not in ctrls]
         if missing:
             raise InvalidConfig(f"{where}: no controller for axis {', '.join(missing)} "
                                 f"(set controllers.{missing[0]} = [board, controller])")
-        self.controllers = {}
+        self.controllers: dict[str, tuple[int, int]] = {}
         for a in self.axes:
             bc = ctrls[a]
             if len(bc) != 2 or not all(isinstance(v, int) and not isinstance(v, bool)
                                        for v in bc) \
-                    or bc[0] not in (0, 1) or not 0 <= bc[1] < proto.MAX_CONTROLLERS:
+                    or bc[0] not in proto.BOARDS or not 0 <= bc[1] < proto.MAX_CONTROLLERS:
                 raise InvalidConfig(f"{where}: controllers.{a} must be [board 0|1, "
-                                    f"controller 0..7], got {list(bc)}")
+                                    f"controller 0..{proto.MAX_CONTROLLERS - 1}], got "
+                                    f"{list(bc)}")
+            if bc in self.controllers.values():
+                raise InvalidConfig(f"{where}: controllers.{a} {list(bc)} is another axis's")
             self.controllers[a] = (bc[0], bc[1])
-        try:
-            self.stop_mode = proto.StopMode[s.stop_mode.upper()]
-        except KeyError:
-            raise InvalidConfig(f"{where}: stop_mode must be one of "
-                                f"{', '.join(m.name.lower() for m in proto.StopMode)}") from None
+        self.stop_mode = proto.StopMode[s.stop_mode.upper()]
+        self.stop_attempts, self.stop_drift = s.stop_attempts, float(s.stop_drift_counts)
         self.port, self.baudrate, self.timeout_s = s.port, s.baudrate, s.timeout_s
         self.turnaround_s, self.retries = s.turnaround_s, s.retries
-        self.rate = proto.serial_rate(len(self.axes), self.baudrate, self.turnaround_s)
+        self.home_timeout_s, self.home_settle_s = s.home_timeout_s, s.home_settle_s
         self.step = float(cfg.step if s.step is None else s.step)
+        self.strict_step = s.strict_step
+        self.measured_turnaround: float | None = None
+        self.rate = proto.serial_rate(list(self.controllers.values()), self.baudrate,
+                                      self.turnaround_s)
         if s.strict_step and self.step < self.rate.min_step:
-            raise InvalidConfig(
-                f"{where}: {len(self.axes)} axes take {self.rate.cycle_s * 1e3:.1f} ms a cycle "
-                f"at {self.baudrate} baud ({self.rate.bytes} bytes); [rig] step "
-                f"{self.step:g} s is shorter than the {self.rate.min_step:g} s this sustains")
+            raise InvalidConfig(f"{where}: {self._rate_text()}")
         counts_per_s, max_lead_counts = s.counts_per_s, s.max_lead_counts
         if counts_per_s is None:
             from shovel.planning.control.models import load_models
@@ -107,71 +140,240 @@ class RT100SerialDriver(SafeDriver):
                 if name.upper() not in proto.Param.__members__:
                     raise InvalidConfig(f"{where}: unknown parameter {name!r} "
                                         f"(one of {', '.join(proto.Param.__members__)})")
+        self.home_targets = {a: home_counts(cfg, a) for a in self.axes}
         self._serial = None
         self._board: int | None = None
+        self._dirty = False              # the line must be resynchronised before the next byte
+        self._suspect: str | None = None  # a resync completed a counter definition
         self._sp: dict[str, float] = {}
+        self._sent: dict[str, int | None] = {a: None for a in self.axes}
         self._pos: dict[str, int] = {}
-        self.protocol_errors = 0
-        self.transactions = 0
+        self._pos_t: float | None = None
+        self._rest: dict[str, int] | None = None   # positions after an acknowledged stop
+        self._moving = False
+        self._last_write_t: float | None = None
+        self.warnings: list[str] = []
+        self.transactions = self.protocol_errors = self.timeouts = self.resyncs = 0
+        self.stops = self.unanswered_starts = self.late_bytes = 0
+        self.last_resync: dict | None = None
         self.status: dict[int, dict] = {}
 
+    def _needs_homing(self) -> bool:
+        return not self.assume_homed
+
     def min_step(self) -> float:
-        """Shortest loop step (s) the line sustains for these axes (see ``self.rate``)."""
+        """Shortest loop step (s) the line sustains for these axes (see ``self.rate``; after
+        open, with the measured turnaround)."""
         return self.rate.min_step
 
+    def _rate_text(self) -> str:
+        r = self.rate
+        how = "measured" if self.measured_turnaround is not None else "assumed"
+        return (f"{r.axes} axes take {r.cycle_s * 1e3:.1f} ms a cycle at {self.baudrate} baud "
+                f"({r.bytes} bytes, {r.transactions} transactions, {how} board turnaround "
+                f"{r.turnaround_s * 1e3:.1f} ms): the step {self.step:g} s is shorter than "
+                f"the {r.min_step:g} s this sustains; set [driver.serial] step = "
+                f"{r.min_step:g} or more (on a USB adapter, set its latency timer to 1 ms)")
+
     # -- the line ---------------------------------------------------------------------
+    def _quiet_s(self) -> float:
+        byte = proto.BITS_PER_BYTE / self.baudrate
+        return max(3 * byte, 2 * (self.measured_turnaround or self.turnaround_s), 0.002)
+
+    def _settle(self) -> bytes:
+        """Wait until nothing has arrived for a quiet period; what did arrive."""
+        s, got = self._serial, b""
+        quiet = self._quiet_s()
+        deadline = time.monotonic() + max(self.timeout_s, 5 * quiet)
+        while True:
+            time.sleep(quiet)
+            n = s.in_waiting
+            if not n or time.monotonic() > deadline:
+                return got
+            got += s.read(n)
+
+    def _resync(self) -> None:
+        """After a timeout or a garbled reply, before any other byte: let the line settle,
+        end any frame a board may be waiting on (two ``0x00``), let it settle again, and
+        select the board afresh (garbage may have switched it)."""
+        self._dirty = False
+        self._board = None
+        self.resyncs += 1
+        before = self._settle()
+        self._serial.write(proto.resync_bytes())
+        after = self._settle()
+        self.last_resync = {"before": before.hex(), "after": after.hex()}
+        if any(proto.DEFINE_POSITION_ACK <= b <= proto.DEFINE_POSITION_ACK | 0x0F
+               for b in after):
+            self._suspect = (f"serial driver: the line was resynchronised and a board "
+                             f"answered {after.hex()}: a counter may have been redefined by "
+                             f"a garbled frame; home again")
+
     def _transact(self, tx: proto.Transaction) -> bytes:
-        """Send ``tx`` and return its reply; flush and retry on garbage."""
+        """Send ``tx`` and return its checked reply (after a resync if the line is dirty)."""
+        import serial
+
         s = self._serial
-        for attempt in range(self.retries + 1):
-            if s.in_waiting:                      # bytes nobody asked for: garbage
-                self.protocol_errors += 1
-                s.reset_input_buffer()
+        if s is None:
+            raise LinkLost(f"serial driver: {self.port} is not open")
+        try:
+            if self._dirty:
+                self._resync()
+            waiting = s.in_waiting
+            if waiting:                        # a late reply (a start's) or stray bytes
+                self.late_bytes += len(s.read(waiting))
             s.write(tx.request)
             reply = s.read(tx.reply_len)
-            self.transactions += 1
-            if len(reply) < tx.reply_len:
-                raise LinkLost(f"serial driver: no reply to {tx.what} ({tx.request.hex()}) "
-                               f"within {self.timeout_s * 1e3:.0f} ms on {self.port}")
-            if tx.expect is None or reply[0] == tx.expect:
-                return reply
+            if tx.more and len(reply) == tx.reply_len:
+                time.sleep(2 * proto.BITS_PER_BYTE / self.baudrate)
+                reply += s.read(s.in_waiting)
+        except (serial.SerialException, OSError) as e:
+            raise LinkLost(f"serial driver: {self.port}: {e}") from None
+        self.transactions += 1
+        if len(reply) < tx.reply_len:
+            if tx.optional and not reply:
+                self.unanswered_starts += 1
+                return b""
+            self._dirty = True
+            self.timeouts += 1
+            raise _NoReply(f"serial driver: no reply to {tx.what} ({tx.request.hex()}) "
+                           f"within {self.timeout_s * 1e3:.0f} ms on {self.port}"
+                           + (f" (got {reply.hex()})" if reply else ""))
+        if tx.expect is not None and reply[0] != tx.expect:
+            self._dirty = True
             self.protocol_errors += 1
-            time.sleep(min(self.timeout_s, 0.01))   # let the rest of the garbage arrive
-            s.reset_input_buffer()
-            if attempt == self.retries:
-                raise ProtocolError(f"serial driver: {tx.what} answered {reply.hex()}, "
-                                    f"expected {tx.expect:02x}")
+            raise ProtocolError(f"serial driver: {tx.what} ({tx.request.hex()}) answered "
+                                f"{reply.hex()}, expected {tx.expect:02x}")
+        return reply
+
+    def _retrying(self, fn: Callable[[], T]) -> T:
+        """``fn()``, again after a resync on a timeout or a garbled reply (``retries``)."""
+        for attempt in range(self.retries + 1):
+            try:
+                return fn()
+            except (_NoReply, ProtocolError):
+                if attempt == self.retries:
+                    raise
         raise AssertionError("unreachable")
+
+    def _decode(self, decode: Callable[[bytes], T], reply: bytes) -> T:
+        try:
+            return decode(reply)
+        except proto.ProtocolViolation as e:
+            self._dirty = True
+            self.protocol_errors += 1
+            raise ProtocolError(f"serial driver: {e}") from None
 
     def _select(self, board: int) -> None:
+        """Make ``board`` the one listening: ``0x29`` then ``0x01``, until it answers."""
         if self._board == board:
             return
-        try:
-            now = proto.decode_board(self._transact(proto.query_board()))
-            if now != board:
-                self._transact(proto.switch_board())
-                now = proto.decode_board(self._transact(proto.query_board()))
-        except proto.ProtocolViolation as e:
-            raise ProtocolError(f"serial driver: {e}") from None
-        if now != board:
-            raise ProtocolError(f"serial driver: board {board} not answering (got {now})")
-        self._board = board
+        for _ in range(2 * len(proto.BOARDS)):
+            self._board = None
+            self._transact(proto.switch_board())
+            now = self._decode(proto.decode_board, self._transact(proto.identify()))
+            self._board = now
+            if now == board:
+                return
+        raise ProtocolError(f"serial driver: board {board} did not answer "
+                            f"(switched {2 * len(proto.BOARDS)} times)")
+
+    def _on(self, axis: str, tx: proto.Transaction) -> bytes:
+        self._select(self.controllers[axis][0])
+        return self._transact(tx)
 
     def _position(self, axis: str) -> int:
-        b, c = self.controllers[axis]
+        c = self.controllers[axis][1]
+        value = self._decode(proto.decode_position, self._on(axis, proto.read_position(c)))
         lim = self.limits[axis]
         slack = self.safety.jump_allowance_counts + self.safety.soft_margin_counts + 100
-        for attempt in range(self.retries + 1):
-            self._select(b)
-            value = proto.decode_position(self._transact(proto.read_position(c)))
-            if lim.counts_min - slack <= value <= lim.counts_max + slack:
-                return value
+        if not self._homed:                   # a counter from power-on: anywhere in a span
+            slack += lim.counts_max - lim.counts_min
+        if not lim.counts_min - slack <= value <= lim.counts_max + slack:
+            self._dirty = True
             self.protocol_errors += 1
-            self._serial.reset_input_buffer()
-            if attempt == self.retries:
-                raise ProtocolError(f"serial driver: {axis} position {value} is not a "
-                                    f"position of that axis (garbage on the line?)")
-        raise AssertionError("unreachable")
+            raise ProtocolError(f"serial driver: {axis} reads {value} counts, not a position "
+                                f"of that axis (garbage on the line?)")
+        return value
+
+    def _positions(self) -> dict[str, int]:
+        return {a: self._retrying(lambda a=a: self._position(a)) for a in self.axes}
+
+    def _write_param(self, axis: str, param: proto.Param, value: int) -> None:
+        for tx in proto.write_parameter(self.controllers[axis][1], param, int(value)):
+            self._on(axis, tx)
+
+    def _move(self, axis: str, target: int) -> None:
+        """NEW_POSITION ``target`` and start, for one axis (homing)."""
+        self._retrying(lambda: self._write_param(axis, proto.Param.NEW_POSITION, target))
+        self._on(axis, proto.start([self.controllers[axis][1]]))
+        self._moving = True
+
+    def _manual(self, drives: Mapping[str, proto.Drive], boards: tuple[int, ...] = proto.BOARDS
+                ) -> None:
+        """Manual drive (``0x80``) on ``boards``: ``drives`` per axis, the rest stopped
+        powered (the reference drives both boards)."""
+        for b in sorted(boards, key=lambda b: b != self._board):
+            field = {self.controllers[a][1]: d for a, d in drives.items()
+                     if self.controllers[a][0] == b}
+
+            def send(b=b, field=field) -> None:
+                self._select(b)
+                self._transact(proto.manual_drive(field))
+
+            self._retrying(send)
+
+    def _stop_boards(self, mode: proto.StopMode) -> None:
+        """Stop both boards, each repeated until it acknowledges (``stop_attempts``, the
+        line resynchronised before each repeat); :class:`StopFailed` if one never does.
+        On a line where a board stayed silent, the other board gets one try."""
+        attempts, failures = self.stop_attempts, []
+        for b in sorted(proto.BOARDS, key=lambda b: b != self._board):
+            last: DriverFault | None = None
+            silent = True
+            for _ in range(attempts):
+                try:
+                    self._select(b)
+                    self._transact(proto.stop(mode))
+                    self.stops += 1
+                    last = None
+                    break
+                except (_NoReply, ProtocolError) as e:
+                    last = e
+                    silent = silent and isinstance(e, _NoReply)
+            if last is not None:
+                failures.append(f"board {b}: {last.message}")
+                if silent:
+                    attempts = 1
+        if failures:
+            raise StopFailed(f"serial driver: a stop was not acknowledged (repeated "
+                             f"{self.stop_attempts} times, the line resynchronised before "
+                             f"each): {'; '.join(failures)}")
+
+    def _after_stop(self) -> None:
+        """The boards acknowledged a stop: where every axis rests now (for the check that
+        it stays there), and no targets in flight."""
+        self._moving = False
+        self._last_write_t = None
+        self._sent = {a: None for a in self.axes}
+        try:
+            pos = {a: self._position(a) for a in self.axes}
+        except DriverFault:
+            self._rest = None
+            return
+        self._pos, self._pos_t = pos, self._now()
+        self._rest = dict(pos)
+        self._sp = {a: float(p) for a, p in pos.items()}
+
+    def _moved_since_stop(self, counts: Mapping[str, int]) -> tuple[str, int] | None:
+        if self._rest is None:
+            return None
+        moved = {a: counts[a] - self._rest[a] for a in self.axes
+                 if abs(counts[a] - self._rest[a]) > self.stop_drift}
+        if not moved:
+            return None
+        a = max(moved, key=lambda k: abs(moved[k]))
+        return a, moved[a]
 
     # -- back end ---------------------------------------------------------------------
     def _open(self) -> None:
@@ -187,58 +389,118 @@ class RT100SerialDriver(SafeDriver):
                 write_timeout=self.timeout_s, xonxoff=False, rtscts=False, dsrdtr=False)
         except (serial.SerialException, ValueError, OSError) as e:
             raise LinkLost(f"serial driver: cannot open {self.port}: {e}") from None
+        self._board, self._dirty, self._suspect = None, False, None
+        self.warnings = []
         try:
-            self._board = None
+            self._serial.write(bytes((proto.INIT,)))          # [Rtx.__init__]
+            time.sleep(proto.INIT_SETTLE_S)
             self._serial.reset_input_buffer()
+            self._measure()
             for b in sorted({b for b, _ in self.controllers.values()}):
                 self._select(b)
-                self.status[b] = proto.decode_status(self._transact(proto.status()))
+                self.status[b] = self._decode(proto.decode_status,
+                                              self._retrying(lambda: self._transact(
+                                                  proto.status())))
             for a, ps in self.parameters.items():
-                b, c = self.controllers[a]
-                self._select(b)
                 for name, value in ps.items():
-                    for tx in proto.write_parameter(c, proto.Param[name.upper()], int(value)):
-                        self._transact(tx)
-            self._pos = {a: self._position(a) for a in self.axes}
-            self._sp = {a: float(p) for a, p in self._pos.items()}
-        except proto.ProtocolViolation as e:
-            raise ProtocolError(f"serial driver: {e}") from None
+                    self._retrying(lambda a=a, n=name, v=value: self._write_param(
+                        a, proto.Param[n.upper()], int(v)))
+            pos = self._positions()
         except (serial.SerialException, OSError) as e:
             raise LinkLost(f"serial driver: {self.port}: {e}") from None
+        if self._homed and self._pos:
+            drift = {a: pos[a] - self._pos[a] for a in self.axes if a in self._pos
+                     and abs(pos[a] - self._pos[a]) > self.stop_drift + self.max_lead[a]}
+            if drift:
+                self._homed = False
+                changes = ", ".join(f"{a} {d:+d}" for a, d in drift.items())
+                self.warnings.append(f"the counters changed while the port was closed "
+                                     f"({changes} counts; the boards lost power?): home "
+                                     f"again")
+        self._pos, self._pos_t = pos, self._now()
+        self._sp = {a: float(p) for a, p in pos.items()}
+        self._sent = {a: None for a in self.axes}
+        self._rest, self._moving, self._last_write_t = None, False, None
+
+    def _measure(self) -> None:
+        """Time a few position reads: the board's turnaround (their median less the wire
+        time), and with it the step the line sustains; refuse a shorter loop step."""
+        a = self.axes[0]
+        self._select(self.controllers[a][0])
+        samples = []
+        for _ in range(5):
+            tx = proto.read_position(self.controllers[a][1])
+            t0 = time.perf_counter()
+            reply = self._retrying(lambda tx=tx: self._transact(tx))
+            samples.append(proto.turnaround(time.perf_counter() - t0, tx, len(reply),
+                                            self.baudrate))
+        self.measured_turnaround = statistics.median(samples)
+        self.rate = proto.serial_rate(list(self.controllers.values()), self.baudrate,
+                                      self.measured_turnaround)
+        if self.step < self.rate.min_step:
+            if self.strict_step:
+                raise LinkTooSlow(f"serial driver: {self._rate_text()}")
+            self.warnings.append(self._rate_text())
 
     def _read(self) -> Reading:
+        if self._suspect is not None:
+            why, self._suspect = self._suspect, None
+            self._homed = False
+            raise EncoderJump(why)
         t_first = None
         counts = {}
         for a in self.axes:
-            counts[a] = self._position(a)
+            counts[a] = self._retrying(lambda a=a: self._position(a))
             if t_first is None:
                 t_first = self._now()
-        self._pos = counts
+        self._pos, self._pos_t = counts, t_first
+        moved = self._moved_since_stop(counts)
+        if moved is not None:
+            raise MovedAfterStop(f"serial driver: {moved[0]} moved {moved[1]:+d} counts after "
+                                 f"an acknowledged stop", axis=moved[0])
         return Reading(t_first, counts)
 
     def _write(self, commands: Mapping[str, float]) -> None:
+        if all(u == 0.0 for u in commands.values()):
+            if self._moving:                     # zeros after a move: stop the boards
+                self._stop_boards(self.stop_mode)
+                self._after_stop()
+            return
+        now = self._now()
+        dt = self.step if self._last_write_t is None else \
+            min(2 * self.step, max(0.0, now - self._last_write_t))
+        self._last_write_t = now
         m = self.safety.soft_margin_counts
+        starts: dict[int, list[int]] = {}
         for a in self.axes:
             u = commands[a]
             if u == 0.0:
-                continue                       # the board holds the last set point
+                continue                         # the board finishes its last target
             lim, pos = self.limits[a], self._pos[a]
-            sp = self._sp[a] + u * self.gain[a] * self.step
+            sp = self._sp[a] + u * self.gain[a] * dt
             sp = min(pos + self.max_lead[a], max(pos - self.max_lead[a], sp))
-            sp = min(lim.counts_max - m, max(lim.counts_min + m, sp))
+            if self._homed:
+                sp = min(lim.counts_max - m, max(lim.counts_min + m, sp))
             self._sp[a] = sp
+            target = round(sp)
+            if target == self._sent[a]:
+                continue
+            self._retrying(lambda a=a, t=target: self._write_param(
+                a, proto.Param.NEW_POSITION, t))
+            self._sent[a] = target
             b, c = self.controllers[a]
+            starts.setdefault(b, []).append(c)
+        for b, cs in starts.items():
             self._select(b)
-            self._transact(proto.write_position(c, round(sp)))
+            self._transact(proto.start(cs))
+        if starts:
+            self._moving, self._rest = True, None
 
     def _stop(self) -> None:
         if self._serial is None:
             return
-        for b in sorted({b for b, _ in self.controllers.values()}):
-            self._select(b)
-            self._transact(proto.stop(self.stop_mode))
-        # the board now holds where it is; continue from the measured positions
-        self._sp = {a: float(p) for a, p in self._pos.items()}
+        self._stop_boards(self.stop_mode)
+        self._after_stop()
 
     def _close(self) -> None:
         s, self._serial = self._serial, None
@@ -246,8 +508,151 @@ class RT100SerialDriver(SafeDriver):
         if s is not None:
             s.close()
 
+    def reset(self) -> Reading:
+        """After a fault: close the port and open it again (a USB adapter pulled and put
+        back is a new device; the old handle never works again), then read."""
+        self.open()
+        return self.read()
+
+    def _watch(self) -> DriverFault | None:
+        """In fault: read the rig; an axis that moved after the acknowledged stop gets the
+        stop again and is a fault of its own."""
+        if self._serial is None or self._rest is None or isinstance(self._fault, LinkLost):
+            return None
+        moved = self._moved_since_stop({a: self._position(a) for a in self.axes})
+        if moved is None:
+            return None
+        try:
+            self._stop_boards(self.stop_mode)
+            self._after_stop()
+        except DriverFault:
+            pass
+        return MovedAfterStop(f"serial driver: {moved[0]} moved {moved[1]:+d} counts after "
+                              f"an acknowledged stop (the stop was sent again)", axis=moved[0])
+
+    # -- homing and jogging (the reference's procedures, one step a cycle) --------------
+    def _wait_still(self, axis: str, progress: dict) -> Generator[dict, None, None]:
+        """Poll until ``axis`` has come to rest (the board says not moving and the counter
+        holds, after ``home_settle_s``); one poll a step [wait]."""
+        b = self.controllers[axis][0]
+        t0, last = self._now(), None
+        while True:
+            def poll(b=b) -> tuple[bool, int]:
+                self._select(b)
+                st = self._decode(proto.decode_status, self._transact(proto.status()))
+                return st["moving"], self._position(axis)
+
+            moving, pos = self._retrying(poll)
+            t = self._now()
+            if not moving and pos == last and t - t0 >= self.home_settle_s:
+                return
+            if t - t0 > self.home_timeout_s:
+                raise HomingFailed(f"serial driver: {axis} did not come to rest within "
+                                   f"{self.home_timeout_s:g} s ({progress.get('phase')}; at "
+                                   f"{pos} counts)", axis=axis)
+            last = pos
+            yield {**progress, "counts": {axis: pos}, "moving": moving}
+
+    def _home_steps(self) -> Generator[dict, None, dict]:
+        """The reference's homing [home, home_ctrl] for this driver's axes, in its order:
+        power allowed (stop mode 3); SPEED 150 and MAX_FORCE 30; per axis three rounds of
+        manual forwards and wait, the counter defined at the axis's maximum, manual stop,
+        a move to the axis's home count. The first axis (z) waits at its top end stop and
+        moves to its home count last, so the others sweep their travel with it there."""
+        order = [a for a in proto.HOME_ORDER if a in self.axes] + \
+            [a for a in self.axes if a not in proto.HOME_ORDER]
+
+        def progress(phase: str, axis: str | None = None, **kw: Any) -> dict:
+            return {"phase": phase, "axis": axis, "order": order,
+                    "index": order.index(axis) if axis else None, **kw}
+
+        self._rest = None
+        self._stop_boards(proto.StopMode.FREE_OFF)        # "Allow power" [home]
+        self._moving = False
+        yield progress("power")
+        for a in order:
+            self._retrying(lambda a=a: self._write_param(a, proto.Param.SPEED,
+                                                         proto.HOME_SPEED))
+            self._retrying(lambda a=a: self._write_param(a, proto.Param.MAX_FORCE,
+                                                         proto.HOME_MAX_FORCE))
+            yield progress("parameters", a)
+        for k, a in enumerate(order):
+            for r in range(proto.HOME_ROUNDS):
+                self._manual({a: proto.Drive.FORWARDS})
+                yield from self._wait_still(a, progress("end_stop", a, round=r + 1))
+            top = self.limits[a].counts_max
+            self._retrying(lambda a=a, top=top: self._on(
+                a, proto.define_position(self.controllers[a][1], top)))
+            self._manual({})
+            yield progress("defined", a, counts={a: top})
+            if k > 0 or len(order) == 1:
+                self._move(a, self.home_targets[a])
+                yield from self._wait_still(a, progress("to_home", a, target=self.home_targets[a]))
+        if len(order) > 1:
+            a = order[0]
+            self._move(a, self.home_targets[a])
+            yield from self._wait_still(a, progress("to_home", a, target=self.home_targets[a]))
+        pos = self._positions()
+        self._pos, self._pos_t = pos, self._now()
+        self._sp = {a: float(p) for a, p in pos.items()}
+        self._sent = {a: None for a in self.axes}
+        self._moving = False
+        return progress("done", counts=pos)
+
+    def _jog_steps(self, axis: str, counts: int, seconds: float
+                   ) -> Generator[dict, None, dict]:
+        """Manual drive of ``axis`` (its board only) until ``counts`` are covered, its soft
+        end-stop is near, or ``seconds`` are over; then manual stop. An axis that makes no
+        progress for ``stall_time_s`` (at least 0.5 s) is stalled."""
+        b = self.controllers[axis][0]
+        sign = 1 if counts > 0 else -1
+        lim, m = self.limits[axis], self.safety.soft_margin_counts
+        start = self._retrying(lambda: self._position(axis))
+        end = start + counts
+        self._rest = None
+        self._manual({axis: proto.Drive.FORWARDS if sign > 0 else proto.Drive.BACKWARDS},
+                     boards=(b,))
+        self._moving = True
+        t0 = best_t = self._now()
+        pos = prev = best = start
+        stall_s = max(0.5, self.safety.stall_time_s)
+        ended = None
+        try:
+            while ended is None:
+                yield {"phase": "jogging", "axis": axis, "counts": {axis: pos}, "target": end}
+                pos, t = self._retrying(lambda: self._position(axis)), self._now()
+                per_step = abs(pos - prev)          # what one more step would add
+                prev = pos
+                if (end - pos) * sign <= per_step / 2:
+                    ended = "distance"
+                elif (sign > 0 and pos >= lim.counts_max - m) or \
+                        (sign < 0 and pos <= lim.counts_min + m):
+                    ended = "end stop"
+                elif t - t0 >= seconds:
+                    ended = "time"
+                elif (pos - best) * sign > self.safety.stall_counts:
+                    best, best_t = pos, t
+                elif t - best_t > stall_s:
+                    raise AxisStalled(f"serial driver: {axis} did not move while jogging "
+                                      f"({t - best_t:.1f} s)", axis=axis)
+        finally:
+            if ended is not None:
+                self._manual({}, boards=(b,))
+                self._moving = False
+        yield {"phase": "stopping", "axis": axis, "counts": {axis: pos}, "target": end}
+        final = self._retrying(lambda: self._position(axis))
+        self._pos[axis] = final
+        self._sp[axis] = float(final)
+        self._sent[axis] = None
+        return {"phase": "done", "axis": axis, "counts": {axis: final}, "target": end,
+                "moved": final - start, "ended_by": ended}
+
     def _detail(self) -> dict:
         return {"port": self.port, "baudrate": self.baudrate, "rate": self.rate.to_json(),
+                "step": self.step, "measured_turnaround_s": self.measured_turnaround,
                 "transactions": self.transactions, "protocol_errors": self.protocol_errors,
-                "set_points": {a: round(v) for a, v in self._sp.items()},
+                "timeouts": self.timeouts, "resyncs": self.resyncs, "stops": self.stops,
+                "unanswered_starts": self.unanswered_starts, "late_bytes": self.late_bytes,
+                "last_resync": self.last_resync, "warnings": list(self.warnings),
+                "targets": {a: v for a, v in self._sent.items() if v is not None},
                 "board_status": {str(b): s for b, s in self.status.items()}}

@@ -148,7 +148,8 @@ def test_registry(cfg):
     # every back end builds from the shipped config (opening needs its hardware)
     serial, can = make_driver(cfg, kind="serial"), make_driver(cfg, kind="can")
     assert serial.kind == "serial" and serial.port == "/dev/ttyUSB0"
-    assert serial.axes == cfg.plane and serial.min_step() <= cfg.step
+    # the serial line cannot carry [rig] step: [driver.serial] step is the loop's with it
+    assert set(serial.axes) == set(cfg.axes) and serial.min_step() <= serial.step
     assert can.kind == "can" and set(can.axes) == set(cfg.axes)
     assert can.pwm.period_samples == 100 and can.channels["z"].output == "pwm"
 

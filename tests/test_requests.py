@@ -49,7 +49,7 @@ def rig():
 
 def test_every_request_the_daemon_posts_has_a_handler():
     assert set(HANDLERS) == {"cmd", "prepare_goal", "start_goal", "set_field", "snapshot",
-                             "inject", "clear_faults"}
+                             "inject", "clear_faults", "home", "jog"}
 
 
 def test_an_unknown_request_is_refused_not_raised(rig):
