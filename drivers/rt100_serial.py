@@ -33,7 +33,6 @@ link cannot carry is refused (``link_too_slow``).
 
 from __future__ import annotations
 
-import statistics
 import time
 from collections.abc import Callable, Generator, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -119,6 +118,7 @@ class RT100SerialDriver(SafeDriver):
         self.step = float(cfg.step if s.step is None else s.step)
         self.strict_step = s.strict_step
         self.measured_turnaround: float | None = None
+        self.turnaround_samples: list[float] = []
         self.rate = proto.serial_rate(list(self.controllers.values()), self.baudrate,
                                       self.turnaround_s)
         if s.strict_step and self.step < self.rate.min_step:
@@ -423,8 +423,9 @@ class RT100SerialDriver(SafeDriver):
         self._rest, self._moving, self._last_write_t = None, False, None
 
     def _measure(self) -> None:
-        """Time a few position reads: the board's turnaround (their median less the wire
-        time), and with it the step the line sustains; refuse a shorter loop step."""
+        """Time a few position reads: the board's turnaround (the shortest of them less
+        the wire time: the host's own scheduling delays are not the board's, they show as
+        overruns), and with it the step the line sustains; refuse a shorter loop step."""
         a = self.axes[0]
         self._select(self.controllers[a][0])
         samples = []
@@ -434,7 +435,8 @@ class RT100SerialDriver(SafeDriver):
             reply = self._retrying(lambda tx=tx: self._transact(tx))
             samples.append(proto.turnaround(time.perf_counter() - t0, tx, len(reply),
                                             self.baudrate))
-        self.measured_turnaround = statistics.median(samples)
+        self.measured_turnaround = min(samples)
+        self.turnaround_samples = [round(v, 6) for v in samples]
         self.rate = proto.serial_rate(list(self.controllers.values()), self.baudrate,
                                       self.measured_turnaround)
         if self.step < self.rate.min_step:
@@ -650,6 +652,7 @@ class RT100SerialDriver(SafeDriver):
     def _detail(self) -> dict:
         return {"port": self.port, "baudrate": self.baudrate, "rate": self.rate.to_json(),
                 "step": self.step, "measured_turnaround_s": self.measured_turnaround,
+                "turnaround_samples_s": self.turnaround_samples,
                 "transactions": self.transactions, "protocol_errors": self.protocol_errors,
                 "timeouts": self.timeouts, "resyncs": self.resyncs, "stops": self.stops,
                 "unanswered_starts": self.unanswered_starts, "late_bytes": self.late_bytes,

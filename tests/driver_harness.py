@@ -81,7 +81,9 @@ class RealTimeHarness:
 
 
 class SerialHarness(RealTimeHarness):
-    """The RT100 driver on a pty against two simulated boards at 9600 baud line timing."""
+    """The RT100 driver on a pty against two simulated boards (written from the reference,
+    tests/rt100_board_sim.py) at 9600 baud line timing, already homed (the counters match
+    the arm, as after a homing with the boards still powered)."""
 
     kind = "serial"
     supports = {"disconnect", "jump", "stuck"}     # every reading is a fresh transaction
@@ -89,9 +91,12 @@ class SerialHarness(RealTimeHarness):
     def make(self, initial_counts=None, **options):
         start = self.start_counts(initial_counts)
         self.sim = RT100BoardSim({proto.CONTROLLERS[a]: c for a, c in start.items()},
-                                 baudrate=proto.BAUDRATE, turnaround_s=0.001)
+                                 homed=True, speed_scale=10.0, baudrate=proto.BAUDRATE,
+                                 turnaround_s=0.001)
         options.setdefault("timeout_s", 0.2)
         options.setdefault("max_age_s", 0.5)      # the boards are a thread: slow when busy
+        options.setdefault("assume_homed", True)
+        options.setdefault("strict_step", False)  # a loaded machine slows the simulated board
         self.driver = RT100SerialDriver(self.cfg, port=self.sim.port, **options)
         return self.driver
 

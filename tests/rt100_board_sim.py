@@ -313,7 +313,7 @@ class RT100BoardSim:
         pending: list[tuple[float, bytes]] = []        # replies not yet due
         master = self.master
         while not stop.is_set():
-            wait = 0.001 if pending else 0.005
+            wait = max(0.0, pending[0][0] - time.monotonic()) if pending else 0.005
             try:
                 r, _, _ = select.select([master], [], [], wait)
             except (OSError, ValueError):

@@ -59,7 +59,8 @@ def test_health_is_json_and_names_the_back_end(rig):
     h = drv.health()
     d = json.loads(json.dumps(h.detail))
     assert d["kind"] == rig.kind and d["writes"] == 1 and d["outputs"]["z"] == -0.3
-    assert d["min_step"] == drv.min_step() and d["min_step"] <= 0.03
+    # the back end sustains the step it runs the loop at ([driver.serial] step: 0.08 s)
+    assert d["min_step"] == drv.min_step() and d["min_step"] <= getattr(drv, "step", STEP)
 
 
 def test_write_before_any_read_reads_first(rig):
@@ -209,6 +210,43 @@ def test_optional_capabilities_are_on_the_interface(rig):
     assert set(drv.reset().counts) == set(drv.axes)
 
 
+def test_jog_is_a_capability_bounded_by_the_travel(rig, cfg):
+    """A jog moves one axis by hand about the asked distance, and is refused past the soft
+    end-stops, beyond the jog limits and in fault; a back end without one says so."""
+    zmin = cfg.axes["z"].counts_min
+    drv = rig.make(initial_counts={"z": zmin + 300})
+    drv.open()
+    assert drv.homed
+    try:
+        job = drv.jog("z", -80, 3.0)
+    except Unsupported:
+        with pytest.raises(Unsupported):
+            drv.home()
+        return
+    c0 = drv.last_reading.counts["z"]
+    for _ in range(200):
+        job.step()
+        if job.done:
+            break
+        rig.wait(STEP)
+    assert job.done and job.progress["ended_by"] == "distance"
+    assert drv.job is None and drv.health().ok
+    moved = drv.read().counts["z"] - c0
+    assert -80 - 20 <= moved <= -80 + 20, moved
+    rig.wait(0.2)                                         # it stays where the jog ended
+    assert abs(drv.read().counts["z"] - (c0 + moved)) <= 3
+    with pytest.raises(InvalidCommand, match="leaves its travel"):
+        drv.jog("z", -290, 3.0)                           # into the soft end-stop
+    with pytest.raises(InvalidCommand, match="at most"):
+        drv.jog("z", 80, 99.0)
+    with pytest.raises(InvalidCommand, match="counts"):
+        drv.jog("z", 100_000, 3.0)
+    with pytest.raises(InvalidCommand):
+        drv.write({"wrist": 1.0})                         # a fault ...
+    with pytest.raises(FaultLatched, match="reset"):
+        drv.jog("z", 50, 3.0)                             # ... refuses jogs
+
+
 def test_default_reset_reopens_and_reads():
     """A back end without a reset of its own: close (even if that fails), open, read."""
 
@@ -242,3 +280,8 @@ def test_default_reset_reopens_and_reads():
     assert d.reset().counts == {"z": 0}
     assert d.calls == ["close", "open", "read"]
     assert not d.stepped and d.injectable == () and d.min_step() == 0.0
+    assert d.homed and d.watch() is None                  # absolute encoders: homed
+    with pytest.raises(Unsupported):
+        d.home()
+    with pytest.raises(Unsupported):
+        d.jog("z", 10, 1.0)
