@@ -143,6 +143,7 @@ class RT100SerialDriver(SafeDriver):
         self.home_targets = {a: home_counts(cfg, a) for a in self.axes}
         self._serial = None
         self._board: int | None = None
+        self._want: int | None = None     # the board the next transaction is for
         self._dirty = False              # the line must be resynchronised before the next byte
         self._suspect: str | None = None  # a resync completed a counter definition
         self._sp: dict[str, float] = {}
@@ -177,8 +178,10 @@ class RT100SerialDriver(SafeDriver):
 
     # -- the line ---------------------------------------------------------------------
     def _quiet_s(self) -> float:
+        """How long the line must stay silent to be settled: the longest exchange (a 3-byte
+        request and a 3-byte reply) and twice the board's turnaround."""
         byte = proto.BITS_PER_BYTE / self.baudrate
-        return max(3 * byte, 2 * (self.measured_turnaround or self.turnaround_s), 0.002)
+        return max(6 * byte + 2 * (self.measured_turnaround or self.turnaround_s), 0.002)
 
     def _settle(self) -> bytes:
         """Wait until nothing has arrived for a quiet period; what did arrive."""
@@ -205,6 +208,7 @@ class RT100SerialDriver(SafeDriver):
         self.last_resync = {"before": before.hex(), "after": after.hex()}
         if any(proto.DEFINE_POSITION_ACK <= b <= proto.DEFINE_POSITION_ACK | 0x0F
                for b in after):
+            self._homed = False
             self._suspect = (f"serial driver: the line was resynchronised and a board "
                              f"answered {after.hex()}: a counter may have been redefined by "
                              f"a garbled frame; home again")
@@ -219,6 +223,9 @@ class RT100SerialDriver(SafeDriver):
         try:
             if self._dirty:
                 self._resync()
+                if self._want is not None and tx.request[0] not in (proto.SWITCH_BOARD,
+                                                                    proto.IDENTIFY):
+                    self._select(self._want)
             waiting = s.in_waiting
             if waiting:                        # a late reply (a start's) or stray bytes
                 self.late_bytes += len(s.read(waiting))
@@ -265,7 +272,11 @@ class RT100SerialDriver(SafeDriver):
             raise ProtocolError(f"serial driver: {e}") from None
 
     def _select(self, board: int) -> None:
-        """Make ``board`` the one listening: ``0x29`` then ``0x01``, until it answers."""
+        """Make ``board`` the one listening: ``0x29`` then ``0x01``, until it answers (after
+        a resync if the line is dirty)."""
+        self._want = board
+        if self._dirty:
+            self._resync()
         if self._board == board:
             return
         for _ in range(2 * len(proto.BOARDS)):

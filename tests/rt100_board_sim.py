@@ -50,8 +50,10 @@ Faults for tests: :meth:`unplug` / :meth:`replug` (the port's path is a symlink,
 keep power), :meth:`power_cycle` (counters back to 0), :meth:`pull_cable` /
 :meth:`plug_cable` (nothing gets through either way, the port stays), :meth:`garbage`
 (stray bytes to the host), ``noisy`` (every reply garbled), :meth:`flip_next` (a byte the
-host sends arrives changed: a flipped bit), :meth:`jump` (an encoder glitch), :meth:`stick`
-(a jammed axis), ``ignore_stops`` (a board that acknowledges stops and keeps driving).
+host sends arrives changed: a flipped bit), :meth:`stray` (a stray byte before a reply),
+:meth:`jump` (an encoder glitch), :meth:`stick` (a jammed axis), :meth:`runaway` (an axis
+driving by itself),
+``ignore_stops`` (a board that acknowledges stops and keeps driving).
 With ``baudrate`` given, every reply is held back by the time the request and the reply
 take on a line of that speed (a pty has none), plus ``turnaround_s``: a slow board.
 """
@@ -166,6 +168,7 @@ class RT100BoardSim:
         self.log: list[bytes] = []             # every complete request, in order
         self.stops: list[tuple[int, int]] = []  # (board, mode) received
         self._flips: list[tuple[int, int]] = []
+        self._stray = b""
         self._after_switch = False
         self._rng = random.Random(seed)
         self._lock = threading.RLock()
@@ -243,6 +246,17 @@ class RT100BoardSim:
         """The next byte ``sent`` by the host arrives as ``received`` (a flipped bit)."""
         with self._lock:
             self._flips.append((sent, received))
+
+    def stray(self, data: bytes = b"\x55") -> None:
+        """``data`` goes out just before the next reply (a stray byte on the line)."""
+        with self._lock:
+            self._stray = bytes(data)
+
+    def runaway(self, key: tuple[int, int], direction: int = 1) -> None:
+        """``key`` starts driving by itself (as a garbled manual-drive frame would make it)."""
+        with self._lock:
+            self._physics()
+            self.axes[key].state, self.axes[key].direction = "manual", direction
 
     def jump(self, key: tuple[int, int], counts: int = 500) -> None:
         with self._lock:
@@ -358,6 +372,7 @@ class RT100BoardSim:
                         continue
                     if self.noisy:
                         reply = bytes(self._rng.randrange(256) for _ in reply)
+                    reply, self._stray = self._stray + reply, b""
                     delay = self.turnaround_s
                     if self.baudrate:
                         delay += (len(req) + len(reply)) * BYTE_BITS / self.baudrate
