@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "goal": "shovel.daemon.cli.goal",
     "watch": "shovel.daemon.cli.watch",
     "cmd": "shovel.daemon.cli.cmd",
+    "jog": "shovel.daemon.cli.jog",
     "log": "shovel.daemon.cli.log",
     "ident": "shovel.daemon.cli.ident",
     "sim": "shovel.daemon.cli.sim",
