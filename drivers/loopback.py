@@ -37,8 +37,8 @@ class LoopbackDriver(SafeDriver):
     The simulated encoders are absolute (``homed`` from the start), so homing needs no end
     stops here: it drives every axis to where the real rig's homing leaves it
     (``[axes.NAME] home_counts``), the first of the RT100's homing order (z) last, so a
-    simulated run sees the same pose after ``shovel cmd home``. A jog drives its axis at
-    ``u = ±0.5`` until the distance is covered (or the time is up, or a soft end-stop).
+    simulated run sees the same pose after ``shovel cmd home``. A jog drives its axis to
+    its target (at most ``u = ±0.5``), or until the time is up.
 
     Parameters
     ----------
@@ -197,30 +197,28 @@ class LoopbackDriver(SafeDriver):
     def _jog_steps(self, axis: str, counts: int, seconds: float
                    ) -> Generator[dict, None, dict]:
         sign = 1 if counts > 0 else -1
-        lim, m = self.limits[axis], self.safety.soft_margin_counts
         start = self._drive({})[axis]
         end, t0 = start + counts, self._now()
-        best, best_t, prev, ended = start, t0, start, None
+        best, best_t, last, ended = start, t0, None, None
         pos = start
         try:
             while True:
-                pos = self._drive({axis: sign * JOB_COMMAND})[axis]
+                pos = self._drive({})[axis]
                 t = self._now()
-                if (end - pos) * sign <= abs(pos - prev) / 2:
+                if abs(end - pos) <= 1 and pos == last:
                     ended = "distance"
-                elif (sign > 0 and pos >= lim.counts_max - m) or \
-                        (sign < 0 and pos <= lim.counts_min + m):
-                    ended = "end stop"
                 elif t - t0 >= seconds:
                     ended = "time"
                 elif (pos - best) * sign > self.safety.stall_counts:
                     best, best_t = pos, t
-                elif t - best_t > max(0.5, self.safety.stall_time_s):
+                elif abs(end - pos) > 1 and t - best_t > max(0.5, self.safety.stall_time_s):
                     raise AxisStalled(f"loopback driver: {axis} did not move while jogging",
                                       axis=axis)
                 if ended:
                     break
-                prev = pos
+                last = pos
+                self._drive({axis: max(-JOB_COMMAND, min(JOB_COMMAND,
+                                                         HOME_GAIN * (end - pos)))})
                 yield {"phase": "jogging", "axis": axis, "counts": {axis: pos}, "target": end}
         finally:
             self._u = {a: 0.0 for a in self.axes}

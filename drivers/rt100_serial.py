@@ -56,6 +56,8 @@ if TYPE_CHECKING:
     from shovel.config.rig import RigConfig
 
 T = TypeVar("T")
+#: the retries of a transaction in homing and jogging (slow procedures, no cycle to keep)
+JOB_RETRIES = 3
 
 
 class _NoReply(LinkLost):
@@ -144,6 +146,7 @@ class RT100SerialDriver(SafeDriver):
         self._serial = None
         self._board: int | None = None
         self._want: int | None = None     # the board the next transaction is for
+        self._patience = 0                # extra retries while a job runs
         self._dirty = False              # the line must be resynchronised before the next byte
         self._suspect: str | None = None  # a resync completed a counter definition
         self._sp: dict[str, float] = {}
@@ -234,6 +237,13 @@ class RT100SerialDriver(SafeDriver):
             if tx.more and len(reply) == tx.reply_len:
                 time.sleep(2 * proto.BITS_PER_BYTE / self.baudrate)
                 reply += s.read(s.in_waiting)
+        except serial.SerialTimeoutException:
+            # pyserial also says this when the write went out but took its thread longer
+            # than write_timeout: whatever was sent, the line is resynchronised first
+            self._dirty = True
+            self.timeouts += 1
+            raise _NoReply(f"serial driver: writing {tx.what} ({tx.request.hex()}) to "
+                           f"{self.port} timed out") from None
         except (serial.SerialException, OSError) as e:
             raise LinkLost(f"serial driver: {self.port}: {e}") from None
         self.transactions += 1
@@ -254,12 +264,14 @@ class RT100SerialDriver(SafeDriver):
         return reply
 
     def _retrying(self, fn: Callable[[], T]) -> T:
-        """``fn()``, again after a resync on a timeout or a garbled reply (``retries``)."""
-        for attempt in range(self.retries + 1):
+        """``fn()``, again after a resync on a timeout or a garbled reply (``retries``; at
+        least :data:`JOB_RETRIES` in homing and jogging, where patience costs no cycle)."""
+        retries = max(self.retries, self._patience)
+        for attempt in range(retries + 1):
             try:
                 return fn()
             except (_NoReply, ProtocolError):
-                if attempt == self.retries:
+                if attempt == retries:
                     raise
         raise AssertionError("unreachable")
 
@@ -317,7 +329,7 @@ class RT100SerialDriver(SafeDriver):
     def _move(self, axis: str, target: int) -> None:
         """NEW_POSITION ``target`` and start, for one axis (homing)."""
         self._retrying(lambda: self._write_param(axis, proto.Param.NEW_POSITION, target))
-        self._on(axis, proto.start([self.controllers[axis][1]]))
+        self._retrying(lambda: self._on(axis, proto.start([self.controllers[axis][1]])))
         self._moving = True
 
     def _manual(self, drives: Mapping[str, proto.Drive], boards: tuple[int, ...] = proto.BOARDS
@@ -408,10 +420,11 @@ class RT100SerialDriver(SafeDriver):
             self._serial.reset_input_buffer()
             self._measure()
             for b in sorted({b for b, _ in self.controllers.values()}):
-                self._select(b)
-                self.status[b] = self._decode(proto.decode_status,
-                                              self._retrying(lambda: self._transact(
-                                                  proto.status())))
+                def status(b=b) -> dict:
+                    self._select(b)
+                    return self._decode(proto.decode_status, self._transact(proto.status()))
+
+                self.status[b] = self._retrying(status)
             for a, ps in self.parameters.items():
                 for name, value in ps.items():
                     self._retrying(lambda a=a, n=name, v=value: self._write_param(
@@ -438,7 +451,7 @@ class RT100SerialDriver(SafeDriver):
         the wire time: the host's own scheduling delays are not the board's, they show as
         overruns), and with it the step the line sustains; refuse a shorter loop step."""
         a = self.axes[0]
-        self._select(self.controllers[a][0])
+        self._retrying(lambda: self._select(self.controllers[a][0]))
         samples = []
         for _ in range(5):
             tx = proto.read_position(self.controllers[a][1])
@@ -504,8 +517,11 @@ class RT100SerialDriver(SafeDriver):
             b, c = self.controllers[a]
             starts.setdefault(b, []).append(c)
         for b, cs in starts.items():
-            self._select(b)
-            self._transact(proto.start(cs))
+            def begin(b=b, cs=cs) -> None:
+                self._select(b)
+                self._transact(proto.start(cs))
+
+            self._retrying(begin)
         if starts:
             self._moving, self._rest = True, None
 
@@ -567,6 +583,13 @@ class RT100SerialDriver(SafeDriver):
             yield {**progress, "counts": {axis: pos}, "moving": moving}
 
     def _home_steps(self) -> Generator[dict, None, dict]:
+        self._patience = JOB_RETRIES
+        try:
+            return (yield from self._homing())
+        finally:
+            self._patience = 0
+
+    def _homing(self) -> Generator[dict, None, dict]:
         """The reference's homing [home, home_ctrl] for this driver's axes, in its order:
         power allowed (stop mode 3); SPEED 150 and MAX_FORCE 30; per axis three rounds of
         manual forwards and wait, the counter defined at the axis's maximum, manual stop,
@@ -614,49 +637,47 @@ class RT100SerialDriver(SafeDriver):
 
     def _jog_steps(self, axis: str, counts: int, seconds: float
                    ) -> Generator[dict, None, dict]:
-        """Manual drive of ``axis`` (its board only) until ``counts`` are covered, its soft
-        end-stop is near, or ``seconds`` are over; then manual stop. An axis that makes no
-        progress for ``stall_time_s`` (at least 0.5 s) is stalled."""
-        b = self.controllers[axis][0]
-        sign = 1 if counts > 0 else -1
-        lim, m = self.limits[axis], self.safety.soft_margin_counts
+        self._patience = JOB_RETRIES
+        try:
+            return (yield from self._jogging(axis, counts, seconds))
+        finally:
+            self._patience = 0
+
+    def _jogging(self, axis: str, counts: int, seconds: float
+                 ) -> Generator[dict, None, dict]:
+        """A move of ``axis`` by ``counts`` (NEW_POSITION and start): the board's own
+        trajectory ends it at the target, so the distance is bounded even if the link is
+        lost mid-jog (a manual drive would run on to the end stop); stopped (checked, both
+        boards) if ``seconds`` run out first. An axis that makes no progress for
+        ``stall_time_s`` (at least 0.5 s) is stalled."""
         start = self._retrying(lambda: self._position(axis))
         end = start + counts
         self._rest = None
-        self._manual({axis: proto.Drive.FORWARDS if sign > 0 else proto.Drive.BACKWARDS},
-                     boards=(b,))
-        self._moving = True
+        self._move(axis, end)
         t0 = best_t = self._now()
-        pos = prev = best = start
+        pos = last = best = start
+        sign = 1 if counts > 0 else -1
         stall_s = max(0.5, self.safety.stall_time_s)
         ended = None
-        try:
-            while ended is None:
-                yield {"phase": "jogging", "axis": axis, "counts": {axis: pos}, "target": end}
-                pos, t = self._retrying(lambda: self._position(axis)), self._now()
-                per_step = abs(pos - prev)          # what one more step would add
-                prev = pos
-                if (end - pos) * sign <= per_step / 2:
-                    ended = "distance"
-                elif (sign > 0 and pos >= lim.counts_max - m) or \
-                        (sign < 0 and pos <= lim.counts_min + m):
-                    ended = "end stop"
-                elif t - t0 >= seconds:
-                    ended = "time"
-                elif (pos - best) * sign > self.safety.stall_counts:
-                    best, best_t = pos, t
-                elif t - best_t > stall_s:
-                    raise AxisStalled(f"serial driver: {axis} did not move while jogging "
-                                      f"({t - best_t:.1f} s)", axis=axis)
-        finally:
-            if ended is not None:
-                self._manual({}, boards=(b,))
-                self._moving = False
-        yield {"phase": "stopping", "axis": axis, "counts": {axis: pos}, "target": end}
+        while ended is None:
+            yield {"phase": "jogging", "axis": axis, "counts": {axis: pos}, "target": end}
+            last, pos, t = pos, self._retrying(lambda: self._position(axis)), self._now()
+            if abs(end - pos) <= 1 and pos == last:
+                ended = "distance"
+            elif t - t0 >= seconds:
+                ended = "time"
+                self._stop_boards(self.stop_mode)
+                self._after_stop()
+            elif (pos - best) * sign > self.safety.stall_counts:
+                best, best_t = pos, t
+            elif abs(end - pos) > 1 and t - best_t > stall_s:
+                raise AxisStalled(f"serial driver: {axis} did not move while jogging "
+                                  f"({t - best_t:.1f} s)", axis=axis)
         final = self._retrying(lambda: self._position(axis))
         self._pos[axis] = final
         self._sp[axis] = float(final)
-        self._sent[axis] = None
+        self._sent[axis] = end if ended == "distance" else None
+        self._moving = False
         return {"phase": "done", "axis": axis, "counts": {axis: final}, "target": end,
                 "moved": final - start, "ended_by": ended}
 

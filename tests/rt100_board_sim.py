@@ -145,12 +145,15 @@ class RT100BoardSim:
         Whether a start (``0xA0 | mask``) is answered.
     status_bytes
         Length of a status reply (at least 2).
+    realtime
+        Serve at SCHED_FIFO 60 where allowed: a board is hardware, and must not wait for
+        CPU behind a daemon's real-time threads (end-to-end tests).
     """
 
     def __init__(self, positions: dict[tuple[int, int], float] | None = None, *,
                  homed: bool = False, speed_scale: float = 1.0, baudrate: int | None = None,
                  turnaround_s: float = 0.0, start_reply: bool = True, status_bytes: int = 3,
-                 seed: int = 0) -> None:
+                 realtime: bool = False, seed: int = 0) -> None:
         self.axes: dict[tuple[int, int], Axis] = {}
         for key, (lo, hi) in TRAVEL.items():
             p = float((positions or {}).get(key, (lo + hi) / 2))
@@ -161,11 +164,14 @@ class RT100BoardSim:
         self.turnaround_s = float(turnaround_s)
         self.start_reply = start_reply
         self.status_bytes = int(status_bytes)
+        self.realtime = realtime
+        self.error: Exception | None = None
         self.board = 1
         self.connected = True
         self.noisy = False
         self.ignore_stops = False
         self.log: list[bytes] = []             # every complete request, in order
+        self.log_t: list[float] = []           # when each arrived (monotonic)
         self.stops: list[tuple[int, int]] = []  # (board, mode) received
         self._flips: list[tuple[int, int]] = []
         self._stray = b""
@@ -192,7 +198,7 @@ class RT100BoardSim:
             link.symlink_to(os.ttyname(self.slave))
             self._stop = threading.Event()
             self._plugged = True
-            self._thread = threading.Thread(target=self._serve, args=(self._stop,),
+            self._thread = threading.Thread(target=self._serve_guarded, args=(self._stop,),
                                             name="rt100-sim", daemon=True)
             self._thread.start()
 
@@ -322,7 +328,20 @@ class RT100BoardSim:
         return any(abs(ax.velocity) > 1e-6 for (b, _), ax in self.axes.items() if b == board)
 
     # -- the serving thread -------------------------------------------------------------
+    def _serve_guarded(self, stop: threading.Event) -> None:
+        try:
+            self._serve(stop)
+        except Exception as e:  # noqa: BLE001 - kept for the test to see
+            self.error = e
+            raise
+
     def _serve(self, stop: threading.Event) -> None:
+        if self.realtime:              # hardware is not starved by the host's real-time threads
+            try:
+                os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
+                                      os.sched_param(60))
+            except (OSError, AttributeError):
+                pass
         buf = b""
         pending: list[tuple[float, bytes]] = []        # replies not yet due
         master = self.master
@@ -367,6 +386,7 @@ class RT100BoardSim:
                         break                             # wait for the arguments
                     req, buf = buf[:n], buf[n:]
                     self.log.append(req)
+                    self.log_t.append(time.monotonic())
                     reply = self._handle(req)
                     if not reply:
                         continue

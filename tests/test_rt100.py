@@ -6,6 +6,7 @@ the driver)."""
 import time
 import tomllib
 
+import numpy as np
 import pytest
 from rt100_board_sim import MAX_FORCE, SPEED, RT100BoardSim
 
@@ -349,21 +350,31 @@ def test_homing_fails_when_an_axis_never_comes_to_rest(cfg):
         s.close()
 
 
-def test_jog_drives_one_axis_by_hand_within_bounds(sim, cfg):
+def test_jog_moves_one_axis_its_distance_within_bounds(sim, cfg):
+    """A jog is a move of one axis (NEW_POSITION and start): the board's trajectory ends
+    it at the target — even if the link goes mid-jog — and a stop ends it in time."""
     d = driver(cfg, sim, jog_max_counts=2000)
     d.open()
     n = len(sim.log)
     p = finish(d.jog("z", -100, 3.0))
-    assert p["ended_by"] == "distance" and -120 <= p["moved"] <= -80
-    assert bytes((0x80, 0x20, 0x00)) in sim.log[n:]          # z backwards, manual drive
-    assert bytes((0x80, 0x00, 0x00)) in sim.log[n:]          # manual stop
+    assert p["ended_by"] == "distance" and p["moved"] == -100
+    assert bytes((0x72, 3, 0xCC)) in sim.log[n:] and b"\xa4" in sim.log[n:]
     here = sim.position(Z)
     time.sleep(0.2)
     assert sim.position(Z) == pytest.approx(here, abs=1)      # at rest after the jog
-    p = finish(d.jog("shoulder", 300, 0.25))                  # the time bound
-    assert p["ended_by"] == "time" and 0 < p["moved"] < 300
+    n = len(sim.stops)
+    p = finish(d.jog("shoulder", 1500, 0.25))                 # the time bound: a stop
+    assert p["ended_by"] == "time" and 0 < p["moved"] < 1500 and len(sim.stops) == n + 2
+    z = sim.position(Z)
+    job = d.jog("z", -200, 3.0)
+    job.step()
+    sim.pull_cable()                                          # the link lost mid-jog ...
+    time.sleep(0.6)
+    assert sim.position(Z) == pytest.approx(z - 200, abs=1)   # ... it ends at its target
+    sim.plug_cable()
+    d.reset()
     with pytest.raises(InvalidCommand, match="leaves its travel"):
-        d.jog("z", 1200, 3.0)                                 # past z's top end-stop
+        d.jog("z", 1400, 3.0)                                 # past z's top end-stop
     with pytest.raises(InvalidCommand, match="1 .. 2000 counts"):
         d.jog("z", -2001, 3.0)
     d.close()
@@ -562,3 +573,92 @@ def test_jog_and_home_are_refused_in_fault(sim, cfg):
     with pytest.raises(FaultLatched, match="reset"):
         d.home()
     d.close()
+
+
+# -- the real daemon ---------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_the_daemon_homes_the_arm_and_the_default_goal_arrives(tmp_path):
+    """`shovel run --driver serial` on the shipped rig file with the port changed, against
+    the boards on a pty (real Zenoh, real MCAP): goals refused until homed, `shovel cmd
+    home --wait`, then the default field's goal arrives, its route entering the field from
+    the home pose above it without touching an obstacle; `shovel jog`.
+
+    One more change than the port, for this shared test machine: the pty's bytes pass
+    through kernel workers that other processes' real-time threads can hold off for a
+    quarter of a second, so the reply timeout is 0.3 s and a reading may be 0.4 s old (a
+    real adapter's board answers within milliseconds; the shipped 0.05 s and 0.1 s)."""
+    import json
+    import subprocess
+    import sys
+
+    from rig_watch import rig_file
+
+    from shovel.daemon.logger import read_log
+    from shovel.daemon.spawn import DaemonProcess
+    from shovel.planning.coarse.field import load_field, points_in_obstacles
+
+    field = load_field("narrow-passage")
+    s = board({SH: 1200, Z: -2500, EL: -400}, homed=False, speed_scale=20.0, realtime=True)
+    try:
+        rig = rig_file(tmp_path, port=f'"{s.port}"', max_age_s="0.4")
+        text = rig.read_text()
+        serial_timeout = [line for line in text.splitlines()
+                          if line.startswith("timeout_s = 0.05") and "retried" in line]
+        assert len(serial_timeout) == 1
+        rig.write_text(text.replace(serial_timeout[0], "timeout_s = 0.3"))
+        with DaemonProcess(tmp_path / "logs", config=rig, driver="serial") as d:
+            assert "runs the loop at 0.08 s" in d.stderr() and "not homed" in d.stderr()
+            cli = [sys.executable, "-m", "shovel.daemon"]
+            with d.client() as c:
+                states, faults = [], []
+                c.subscribe("state", states.append)
+                c.subscribe("fault", faults.append)
+                goal = {"target": field.goal.tolist()}
+                r = c.query("goal", goal, timeout=10)
+                assert not r["accepted"] and r["error"] == "not_homed", r
+                home = subprocess.run(cli + ["cmd", "home", "--wait", "--connect", d.endpoint],
+                                      capture_output=True, text=True, timeout=90)
+                assert home.returncode == 0, home.stderr[-2000:]
+                assert "homed: shoulder 0, z -3129, elbow 0" in home.stdout
+                assert any(st.get("mode") == "homing" for st in states)
+                r = c.query("goal", goal, timeout=30)
+                assert r["accepted"], r
+                deadline = time.monotonic() + 60
+                while time.monotonic() < deadline and not any(
+                        (st.get("goal") or {}).get("status") == "arrived" for st in states):
+                    time.sleep(0.2)
+                assert any((st.get("goal") or {}).get("status") == "arrived"
+                           for st in states), states[-1]
+                assert not faults, faults
+                jog = subprocess.run(cli + ["jog", "z", "2", "--wait", "--json",
+                                            "--connect", d.endpoint],
+                                     capture_output=True, text=True, timeout=60)
+                assert jog.returncode == 0, jog.stderr[-2000:]
+                out = json.loads(jog.stdout)
+                assert out["ended_by"] == "distance" and 4 <= out["moved"] <= 11
+        # the arm is really there: the counters are the arm's after homing
+        target = [cfg_axis.to_counts(v) for cfg_axis, v in
+                  zip([load_config_axes()["shoulder"], load_config_axes()["z"]],
+                      field.goal, strict=True)]
+        assert s.position(SH) == pytest.approx(target[0], abs=4)
+        assert s.position(Z) == pytest.approx(target[1] + out["moved"], abs=4)
+        log = read_log(d.log_paths()[0], ["/goal", "/state", "/log"])
+        events = [m.data for m in log.messages if m.topic == "/goal"]
+        assert any(e.get("event") == "arrived" for e in events)
+        homing = [m.data for m in log.messages if m.topic == "/log"
+                  and m.data.get("event") == "home"]
+        assert [h["status"] for h in homing] == ["started", "done"]
+        moving = np.array([m.data["plane"] for m in log.messages if m.topic == "/state"
+                           and m.data["mode"] == "moving"])
+        assert len(moving) > 5
+        inside = (moving[:, 1] <= field.bounds[1][1])
+        assert not points_in_obstacles(field.mins, field.maxs, moving[inside]).any()
+    finally:
+        s.close()
+
+
+def load_config_axes():
+    from shovel.config.rig import load_config
+
+    return load_config().axes
