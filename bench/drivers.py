@@ -5,8 +5,10 @@
 Prints median and p99 of the time of ``read()`` + ``write()`` for each back end, and the
 same exchange done by hand on the bare transport (pyserial transactions, python-can
 frames) as the peer: the difference is the cost of the driver and its safety layer. The
-serial rows run against the simulated boards with 9600-baud line timing (a pty has none)
-and without; the predicted cycle is :func:`shovel.drivers.rt100_protocol.serial_rate`.
+serial rows run against the simulated boards (tests/rt100_board_sim.py) with 9600-baud
+line timing (a pty has none) and without; a serial cycle is a position read, a move
+(NEW_POSITION, two frames) per axis and a start; the predicted cycle is
+:func:`shovel.drivers.rt100_protocol.serial_rate` with the turnaround measured at open.
 """
 
 from __future__ import annotations
@@ -63,27 +65,38 @@ def bench_loopback(cfg, cycles):
 
 
 def bench_serial(cfg, cycles, baud):
+    """The serial driver's cycle (read every axis, a move for every axis, a start) against
+    the simulated boards, and the same bytes by hand on a bare pyserial port."""
     start = {proto.CONTROLLERS[a]: (ax.counts_min + ax.counts_max) // 2
              for a, ax in cfg.axes.items()}
-    sim = RT100BoardSim(start, baudrate=baud, turnaround_s=0.001 if baud else 0.0)
+    sim = RT100BoardSim(start, homed=True, baudrate=baud,
+                        turnaround_s=0.001 if baud else 0.0)
     try:
-        drv = make_driver(cfg, kind="serial", port=sim.port, turnaround_s=0.001)
-        t_drv = time_driver(drv, cycles, wave(drv.axes))
-        drv.measured_tps = 2 * len(drv.axes) / statistics.median(t_drv)
+        # a gain so high, and a command flipping every cycle, that every write changes
+        # every target: each cycle sends every move, as the peer does
+        drv = make_driver(cfg, kind="serial", port=sim.port, assume_homed=True,
+                          strict_step=False, max_lead_counts=50, timeout_s=0.3,
+                          max_age_s=0.5,          # a shared machine may stall the board
+                          counts_per_s={a: 1e6 for a in cfg.axes})
+        t_drv = time_driver(drv, cycles, lambda k: {a: 0.3 if k % 2 else -0.3
+                                                     for a in drv.axes})
+        drv.measured_tps = drv.rate.transactions / statistics.median(t_drv)
         import serial
 
         s = serial.Serial(sim.port, proto.BAUDRATE, timeout=0.1)
-        ctrls = [proto.CONTROLLERS[a] for a in drv.axes]
+        ctrls = [proto.CONTROLLERS[a][1] for a in drv.axes]
         t_raw = []
-        for _ in range(cycles):
+        for k in range(cycles):
             t = time.perf_counter()
-            for _, c in ctrls:
+            for c in ctrls:
                 s.write(proto.read_position(c).request)
                 s.read(3)
-            for _, c in ctrls:
-                tx = proto.write_position(c, 0)
-                s.write(tx.request)
-                s.read(1)
+            for c in ctrls:                   # a fresh target each cycle, as the driver's
+                for tx in proto.new_position(c, (k % 2) * 10 - 5):
+                    s.write(tx.request)
+                    s.read(1)
+            s.write(proto.start(ctrls).request)
+            s.read(1)
             t_raw.append(time.perf_counter() - t)
         s.close()
         return t_drv, t_raw, drv
@@ -133,11 +146,12 @@ def main() -> int:
                  None))
     drv_s, raw_s, serial_drv = bench_serial(cfg, a.cycles // 3, proto.BAUDRATE)
     rate = serial_drv.rate
-    rows.append(("serial, 9600 baud line timing, 2 axes", stats(drv_s), None))
-    rows.append(("  peer: bare pyserial, same 4 transactions", stats(raw_s), None))
+    n = rate.transactions
+    rows.append((f"serial, 9600 baud line timing, {rate.axes} axes", stats(drv_s), None))
+    rows.append((f"  peer: bare pyserial, same {n} transactions", stats(raw_s), None))
     drv_f, raw_f, _ = bench_serial(cfg, a.cycles, None)
     rows.append(("serial, pty speed (no line timing)", stats(drv_f), None))
-    rows.append(("  peer: bare pyserial, same 4 transactions", stats(raw_f), None))
+    rows.append((f"  peer: bare pyserial, same {n} transactions", stats(raw_f), None))
     drv_c, raw_c = bench_can(cfg, a.cycles)
     rows.append(("can (virtual bus, sync, 3 axes)", stats(drv_c), None))
     rows.append(("  peer: bare python-can, same frames", stats(raw_c), None))
@@ -151,7 +165,8 @@ def main() -> int:
     print(f"{'read + write round trip':46s} {'n':>6s} {'median ms':>10s} {'p99 ms':>10s}")
     for name, s, _ in rows:
         print(f"{name:46s} {s['n']:6d} {s['median_ms']:10.3f} {s['p99_ms']:10.3f}")
-    print(f"\nserial prediction ({rate.axes} axes, 1 ms turnaround): {rate.bytes} bytes, "
+    print(f"\nserial prediction ({rate.axes} axes, measured turnaround "
+          f"{rate.turnaround_s * 1e3:.2f} ms): {rate.bytes} bytes, "
           f"{rate.transactions} transactions, cycle {rate.cycle_s * 1e3:.1f} ms, "
           f"{rate.transactions_per_s:.0f} transactions/s, each encoder "
           f"{rate.encoder_update_hz:.0f} Hz, min step {rate.min_step * 1e3:.0f} ms")
