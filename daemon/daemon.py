@@ -381,7 +381,7 @@ class Daemon:
         return self._verdict(v, field=field.name)
 
     def _cmd(self, obj: Any) -> dict:
-        if isinstance(obj, dict) and obj.get("cmd") in JOBS:
+        if isinstance(obj, dict) and isinstance(obj.get("cmd"), str) and obj["cmd"] in JOBS:
             return self._job_cmd(obj)
         if not isinstance(obj, dict) or not isinstance(obj.get("cmd"), str) or \
                 set(obj) - {"cmd"}:

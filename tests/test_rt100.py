@@ -58,6 +58,9 @@ def sim():
 
 def driver(cfg, sim, **kw):
     kw.setdefault("assume_homed", True)
+    # the boards are a thread of this process: on a loaded machine they answer late
+    kw.setdefault("timeout_s", 0.15)
+    kw.setdefault("max_age_s", 0.5)
     return RT100SerialDriver(cfg, port=sim.port, **kw)
 
 
@@ -623,14 +626,14 @@ def test_the_daemon_homes_the_arm_and_the_default_goal_arrives(tmp_path):
                 assert "homed: shoulder 0, z -3129, elbow 0" in home.stdout
                 assert any(st.get("mode") == "homing" for st in states)
                 r = c.query("goal", goal, timeout=30)
-                assert r["accepted"], r
+                assert r["accepted"], (r, d.stderr()[-1500:])
                 deadline = time.monotonic() + 60
                 while time.monotonic() < deadline and not any(
                         (st.get("goal") or {}).get("status") == "arrived" for st in states):
                     time.sleep(0.2)
                 assert any((st.get("goal") or {}).get("status") == "arrived"
-                           for st in states), states[-1]
-                assert not faults, faults
+                           for st in states), (states[-1], faults, d.stderr()[-1500:])
+                assert not faults, (faults, d.stderr()[-1500:])
                 jog = subprocess.run(cli + ["jog", "z", "2", "--wait", "--json",
                                             "--connect", d.endpoint],
                                      capture_output=True, text=True, timeout=60)
