@@ -4,10 +4,9 @@ fault found while in fault; the bus request's parsing; the entry into the field 
 home pose outside it. The loopback driver on its stepped clock stands in for the rig (the
 serial back end's own procedures: tests/test_rt100.py)."""
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
+from test_requests import NoSolver
 
 from shovel.config.errors import InvalidGoal, MovedAfterStop
 from shovel.daemon.jobs import entry_field, parse_job_request, rig_for_driver
@@ -19,26 +18,13 @@ from shovel.drivers.loopback import LoopbackDriver
 STEP = 0.03
 
 
-class Hold:
-    """A controller that holds (the loop's controller interface, no solver)."""
+class Hold(NoSolver):
+    """The loop's controller interface without a solver, counting its resets."""
 
-    def __init__(self):
-        self.resets = 0
+    resets = 0
 
     def reset(self, counts):
         self.resets += 1
-
-    def hold(self, position=None):
-        pass
-
-    def set_plan(self, plan):
-        pass
-
-    def step(self, counts, dt):
-        return SimpleNamespace(inputs={}, plane=[0.0, 0.0], reference=[])
-
-    def limit_solver(self, max_iter):
-        pass
 
 
 class Unhomed(LoopbackDriver):
