@@ -27,6 +27,9 @@ The tree (codes in brackets)::
      ├── DriverFault [driver_fault]
      │    ├── NotOpen [driver_not_open]
      │    ├── LinkLost [link_lost]
+     │    │    └── HeartbeatLost [heartbeat_lost]
+     │    ├── DeviceEmergency [device_emergency]
+     │    ├── DeviceRefused [device_refused]
      │    ├── ProtocolError [protocol_error]
      │    ├── StaleReading [stale_reading]
      │    ├── EncoderJump [encoder_jump]
@@ -175,6 +178,26 @@ class LinkLost(DriverFault):
     """The connection to the hardware is gone (cable, port, bus, silent board)."""
 
     code = "link_lost"
+
+
+class HeartbeatLost(LinkLost):
+    """A CANopen node's heartbeat stopped, or it reports a state other than OPERATIONAL
+    (it rebooted, or its own watchdog took it out of operation)."""
+
+    code = "heartbeat_lost"
+
+
+class DeviceEmergency(DriverFault):
+    """A CANopen node sent an emergency (EMCY) frame: the device reports an error."""
+
+    code = "device_emergency"
+
+
+class DeviceRefused(DriverFault):
+    """A device refused its configuration at start-up (a CANopen SDO abort, or a node that
+    is not the device profile expected); it was not started."""
+
+    code = "device_refused"
 
 
 class ProtocolError(DriverFault):

@@ -180,9 +180,10 @@ def parse_config(data: dict, path: Path) -> RigConfig:
     for ax in plane:
         if ax not in axes:
             raise InvalidConfig(f"{where}: plane axis {ax!r} has no [axes.{ax}] table")
-    channels = data.get("driver", {}).get("can", {}).get("channels", {})
-    refuse_unknown(channels, list(axes), f"{where}: [driver.can.channels]",
-                   "axis name(s)")
+    for kind in ("can", "canopen"):
+        channels = data.get("driver", {}).get(kind, {}).get("channels", {})
+        refuse_unknown(channels, list(axes), f"{where}: [driver.{kind}.channels]",
+                       "axis name(s)")
     fp = t["field"].path
     return RigConfig(path=path, name=t["rig"].name, step=t["rig"].step, plane=plane,
                      axes=axes, models_path=(path.parent / t["models"].path).resolve(),

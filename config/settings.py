@@ -15,6 +15,8 @@ table                      class                    read by
 ``[driver.serial]``        :class:`SerialConfig`    drivers/rt100_serial.py
 ``[driver.can]``           :class:`CANConfig`       drivers/can_io.py
 ``[driver.can.channels]``  :class:`CANChannel`      drivers/can_io.py (one per axis)
+``[driver.canopen]``       :class:`CANopenConfig`  drivers/canopen_io.py
+  ``.channels``            :class:`CANopenChannel` drivers/canopen_io.py (one per axis)
 ``[daemon]``               :class:`DaemonConfig`    daemon/daemon.py, daemon/cli/ident.py
 ``[log]``                  :class:`LogConfig`       daemon/daemon.py (the MCAP logger)
 ``[bus]``                  :class:`BusConfig`       daemon/daemon.py (Zenoh)
@@ -190,8 +192,8 @@ def _channel_name(v: Any, what: str) -> Any:
 
 
 @dataclass(frozen=True, kw_only=True)
-class CANConfig:
-    """``[driver.can]``: the I/O board on a CAN bus (drivers/can_io.py, docs/drivers.md)."""
+class CANBusConfig:
+    """The python-can bus of a CAN back end (keys of ``[driver.can]``, ``[driver.canopen]``)."""
 
     interface: str = setting("socketcan", text)
     """any python-can interface (tests: ``virtual``); socketcan"""
@@ -201,6 +203,31 @@ class CANConfig:
     """bit/s; default the interface's"""
     bus_options: Mapping[str, Any] = setting(MISSING, _mapping, factory=dict)
     """further keyword arguments of ``can.Bus``"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PWMConfig:
+    """The z amplifier's PWM'd enable (App. B; drivers/pwm.py): keys of ``[driver.can]``
+    and ``[driver.canopen]``."""
+
+    board_sample_hz: float = setting(25000.0, positive, unit="Hz")
+    """Hz, the board's sample rate (the dSPACE's 25 kHz)"""
+    pwm_carrier_hz: float = setting(250.0, positive, unit="Hz")
+    """Hz, the z PWM's carrier; 250 (100 samples a period, 1 % duty steps)"""
+    pwm_min_samples: int = setting(50, integer, lo=2)
+    """carriers with fewer samples a period are refused (App. B: aliasing); 50"""
+    speed_level: int = setting(1, integer, lo=0, hi=1)
+    """the z amplifier's constant speed signal; 1"""
+    max_duty: float = setting(1.0, number, lo=0.0, lo_open=True, hi=1.0)
+    """the PWM duty cycle at |u| = 1, (0, 1]; 1"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CANConfig:
+    """``[driver.can]``: the I/O board on a CAN bus (drivers/can_io.py, docs/drivers.md)."""
+
+    bus: CANBusConfig = flat(CANBusConfig)
+    """the python-can bus (``interface``, ``channel``, ``bitrate``, ``bus_options``)"""
     axes: tuple[str, ...] | None = setting(None, strings)
     """the axes; default every configured axis with a channel"""
     channels: Mapping[str, CANChannel] = setting(MISSING, _channels,
@@ -220,22 +247,125 @@ class CANConfig:
     """s; no encoder frames by then: the board is silent; 0.02"""
     dac_full_scale: int = setting(32767, integer, lo=1, hi=32767)
     """the command value at u = 1 (+10 V); 32767"""
-    board_sample_hz: float = setting(25000.0, positive, unit="Hz")
-    """Hz, the board's sample rate (the dSPACE's 25 kHz)"""
-    pwm_carrier_hz: float = setting(250.0, positive, unit="Hz")
-    """Hz, the z PWM's carrier; 250 (100 samples a period, 1 % duty steps)"""
-    pwm_min_samples: int = setting(50, integer, lo=2)
-    """carriers with fewer samples a period are refused (App. B: aliasing); 50"""
-    speed_level: int = setting(1, integer, lo=0, hi=1)
-    """the z amplifier's constant speed signal; 1"""
-    max_duty: float = setting(1.0, number, lo=0.0, lo_open=True, hi=1.0)
-    """the PWM duty cycle at |u| = 1, (0, 1]; 1"""
+    pwm: PWMConfig = flat(PWMConfig)
+    """the z PWM (``board_sample_hz``, ``pwm_carrier_hz``, ``pwm_min_samples``, ...)"""
+    safety: SafetyConfig = flat(SafetyConfig)
+    """``[driver]``'s safety settings, overridden by any given here"""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CANopenChannel:
+    """``[driver.canopen.channels] AXIS = {...}``: one axis's encoder node (CiA 406) and its
+    output on the I/O module (CiA 401); docs/drivers.md."""
+
+    encoder_node: int | None = setting(None, integer, lo=1, hi=127)
+    """the CiA 406 encoder's node ID (needed for an axis the default wiring lacks)"""
+    output: str = setting("analog", choice, options=("analog", "pwm"))
+    """``analog``: an analogue output (0x6411); ``pwm``: the z amplifier (App. B)"""
+    analog_out: int = setting(1, integer, lo=1, hi=254)
+    """the analogue output: sub-index of 0x6411 (1 = the first)"""
+    pwm_out: int = setting(1, integer, lo=1, hi=254)
+    """the PWM output: sub-index of the manufacturer-specific PWM objects"""
+    digital_out: int = setting(1, integer, lo=1, hi=254)
+    """the 8-bit digital output group (sub-index of 0x6200) of the speed and direction"""
+    speed_bit: int = setting(0, integer, lo=0, hi=7)
+    """bit of the speed signal in that group; 0"""
+    direction_bit: int = setting(1, integer, lo=0, hi=7)
+    """bit of the direction signal in that group; 1"""
+    encoder_scale: float = setting(1.0, number)
+    """position value units (0x6004) per count (not 0; App. B)"""
+    encoder_offset: float = setting(0.0, number)
+    """the position value at count 0 (the 32-bit value read as signed)"""
+    sign: float = setting(1.0, number)
+    """< 0: the amplifier's positive drives the counts down"""
+
+
+#: the RT100 on a CANopen I/O module and three encoders (App. B, fig. B.1)
+DEFAULT_CANOPEN_CHANNELS: dict[str, CANopenChannel] = {
+    "elbow": CANopenChannel(encoder_node=0x11, output="analog", analog_out=1),
+    "shoulder": CANopenChannel(encoder_node=0x12, output="analog", analog_out=2),
+    "z": CANopenChannel(encoder_node=0x13, output="pwm", pwm_out=1),
+}
+
+
+def _canopen_channels(v: Any, what: str) -> dict[str, CANopenChannel]:
+    """The default CANopen wiring with each axis's table over it."""
+    given = _mapping(v, what)
+    out = dict(DEFAULT_CANOPEN_CHANNELS)
+    for a, t in given.items():
+        out[a] = read_table(CANopenChannel, t, f"{what}.{a}",
+                            base=DEFAULT_CANOPEN_CHANNELS.get(a))
+    return out
+
+
+def _pdo_transmission(v: Any, what: str) -> int:
+    """An RPDO transmission type: 0 .. 240 (applied at the next SYNC) or 254, 255 (at once)."""
+    t = integer(v, what, lo=0, hi=255)
+    if 240 < t < 254:
+        raise InvalidConfig(f"{what} must be 0 .. 240 (synchronous) or 254, 255 (event), "
+                            f"got {t}")
+    return t
+
+
+@dataclass(frozen=True, kw_only=True)
+class CANopenConfig:
+    """``[driver.canopen]``: a CiA 401 I/O module and CiA 406 encoders (drivers/canopen_io.py,
+    docs/drivers.md)."""
+
+    bus: CANBusConfig = flat(CANBusConfig)
+    """the python-can bus (``interface``, ``channel``, ``bitrate``, ``bus_options``)"""
+    axes: tuple[str, ...] | None = setting(None, strings)
+    """the axes; default every configured axis with a channel"""
+    channels: Mapping[str, CANopenChannel] = setting(
+        MISSING, _canopen_channels, factory=lambda: dict(DEFAULT_CANOPEN_CHANNELS))
+    """per axis its :class:`CANopenChannel`, over the RT100's wiring"""
+    io_node: int = setting(0x10, integer, lo=1, hi=127)
+    """the I/O module's node ID; 0x10"""
+    io_eds: str | None = setting(None, text, empty=False)
+    """the module's EDS (relative to the rig file); default the shipped
+    config/canopen/io401.eds (the simulated module)"""
+    encoder_eds: str | None = setting(None, text, empty=False)
+    """the encoders' EDS (relative to the rig file); default config/canopen/encoder406.eds"""
+    master_node: int = setting(0x7F, integer, lo=1, hi=127)
+    """the node ID this host's heartbeat goes out under (0x700 + it); 0x7F"""
+    heartbeat_ms: int = setting(20, integer, lo=1, hi=0xFFFF)
+    """ms, the nodes' producer heartbeat time (0x1017) set at start-up; 20"""
+    heartbeat_timeout_s: float = setting(0.1, positive, unit="s")
+    """s; a node whose heartbeat is older than this is lost; 0.1"""
+    module_watchdog_ms: int | None = setting(None, integer, lo=1, hi=0xFFFF)
+    """ms the module waits for this host's heartbeat before zeroing its outputs by itself
+    (its consumer heartbeat time, 0x1016); default ``[driver] command_timeout_s`` where the
+    safety layer has it, else 100"""
+    timeout_s: float = setting(0.02, positive, unit="s")
+    """s; an encoder's TPDO not here by then after the SYNC: the link is lost; 0.02"""
+    sdo_timeout_s: float = setting(0.3, positive, unit="s")
+    """s; an SDO answer not here by then: the node does not answer; 0.3"""
+    boot_timeout_s: float = setting(1.0, positive, unit="s")
+    """s the nodes have to report OPERATIONAL after the NMT start; 1"""
+    rpdo: int = setting(1, integer, lo=1, hi=512)
+    """the module's RPDO that carries the outputs; 1"""
+    tpdo: int = setting(1, integer, lo=1, hi=512)
+    """each encoder's TPDO that carries the position; 1"""
+    rpdo_transmission: int = setting(255, _pdo_transmission)
+    """the RPDO's transmission type: 255 (applied on arrival) or 1 .. 240 (at the next SYNC)"""
+    dac_full_scale: int = setting(32767, integer, lo=1, hi=32767)
+    """the 0x6411 value at u = 1 (+10 V); 32767"""
+    pwm_period_index: int = setting(0x2100, integer, lo=0x2000, hi=0x5FFF)
+    """the module's manufacturer-specific PWM period object (saw-tooth samples); 0x2100"""
+    pwm_level_index: int = setting(0x2101, integer, lo=0x2000, hi=0x5FFF)
+    """its PWM comparator level object (mapped into the RPDO); 0x2101"""
+    pwm_error_index: int = setting(0x2102, integer, lo=0x2000, hi=0x5FFF)
+    """its PWM level in the error state (as 0x6444 for analogue outputs); 0x2102"""
+    check_device_type: bool = setting(True, boolean)
+    """refuse a node whose device type (0x1000) is not the profile expected (401, 406)"""
+    pwm: PWMConfig = flat(PWMConfig)
+    """the z PWM (``board_sample_hz``, ``pwm_carrier_hz``, ``pwm_min_samples``, ...)"""
     safety: SafetyConfig = flat(SafetyConfig)
     """``[driver]``'s safety settings, overridden by any given here"""
 
 
 #: the back ends that have a table of their own, ``[driver.KIND]``
-DRIVER_TABLES = ("loopback", "serial", "can")
+DRIVER_TABLES = ("loopback", "serial", "can", "canopen")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -243,7 +373,7 @@ class DriverConfig:
     """``[driver]``: which back end, the safety settings they share, and each one's own."""
 
     kind: str = setting("loopback", text)
-    """the back end: loopback | serial | can (drivers/registry.py); loopback"""
+    """the back end: loopback | serial | can | canopen (drivers/registry.py); loopback"""
     safety: SafetyConfig = flat(SafetyConfig)
     """the shared safety layer's settings (keys of ``[driver]`` itself)"""
     loopback: LoopbackConfig = table(LoopbackConfig)
@@ -252,8 +382,10 @@ class DriverConfig:
     """``[driver.serial]``"""
     can: CANConfig = table(CANConfig)
     """``[driver.can]``"""
+    canopen: CANopenConfig = table(CANopenConfig)
+    """``[driver.canopen]``"""
 
-    def backend(self, kind: str) -> LoopbackConfig | SerialConfig | CANConfig:
+    def backend(self, kind: str) -> LoopbackConfig | SerialConfig | CANConfig | CANopenConfig:
         """The settings of back end ``kind`` (its table over the shared ones)."""
         if kind not in DRIVER_TABLES:
             raise InvalidConfig(f"no settings for driver {kind!r} (one of "

@@ -154,14 +154,15 @@ class CANIODriver(SafeDriver):
         outs = [(c.output, c.index) for c in self.channels.values()]
         if len(set(enc)) != len(enc) or len(set(outs)) != len(outs):
             raise InvalidConfig(f"{where}: two axes share an encoder or an output channel")
-        self.pwm = pwm.pwm_design(s.board_sample_hz, s.pwm_carrier_hz, s.pwm_min_samples)
-        self.interface, self.channel, self.bitrate = s.interface, s.channel, s.bitrate
-        self.bus_options = dict(s.bus_options)
+        self.pwm = pwm.pwm_design(s.pwm.board_sample_hz, s.pwm.pwm_carrier_hz,
+                                  s.pwm.pwm_min_samples)
+        self.interface, self.channel, self.bitrate = s.bus.interface, s.bus.channel, s.bus.bitrate
+        self.bus_options = dict(s.bus.bus_options)
         self.mode, self.timeout_s = s.mode, s.timeout_s
         self.sync_id, self.encoder_id = s.sync_id, s.encoder_id
         self.command_id, self.pwm_id = s.command_id, s.pwm_id
         self.dac_full_scale, self.speed_level, self.max_duty = \
-            s.dac_full_scale, s.speed_level, s.max_duty
+            s.dac_full_scale, s.pwm.speed_level, s.pwm.max_duty
         self._by_id = {self.encoder_id + c.encoder: c for c in self.channels.values()}
         self._bus = None
         self._seq = 0

@@ -23,6 +23,7 @@ DRIVERS: dict[str, tuple[str, str]] = {
     "loopback": ("shovel.drivers.loopback", "LoopbackDriver"),
     "serial": ("shovel.drivers.rt100_serial", "RT100SerialDriver"),
     "can": ("shovel.drivers.can_io", "CANIODriver"),
+    "canopen": ("shovel.drivers.canopen_io", "CANopenDriver"),
 }
 
 
@@ -45,7 +46,8 @@ def make_driver(cfg: RigConfig, kind: str | None = None, **options: Any) -> Safe
     cfg
         The rig configuration.
     kind
-        ``"loopback"``, ``"serial"`` or ``"can"``; default ``[driver] kind`` (loopback).
+        ``"loopback"``, ``"serial"``, ``"can"`` or ``"canopen"``; default ``[driver] kind``
+        (loopback).
     **options
         Settings of the back end and of the safety layer, over those in the config.
     """

@@ -133,7 +133,7 @@ def test_wall_clock_follows_real_time(cfg):
 
 
 def test_registry(cfg):
-    assert set(DRIVERS) == {"loopback", "serial", "can"}
+    assert set(DRIVERS) == {"loopback", "serial", "can", "canopen"}
     d = make_driver(cfg, clock="stepped", noise_counts=0.5)
     assert isinstance(d, LoopbackDriver) and d.plant.noise_counts == 0.5
     assert d.clock == "stepped"

@@ -13,7 +13,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "and state over Zenoh, every cycle logged to an MCAP file. SIGTERM or "
                     "SIGINT stops it cleanly (outputs zero, log finalized).")
     p.add_argument("--config", metavar="PATH", help="rig file (default: config/rig.toml)")
-    p.add_argument("--driver", choices=("loopback", "serial", "can"),
+    p.add_argument("--driver", choices=("loopback", "serial", "can", "canopen"),
                    help="driver back end (default: [driver] kind of the rig file)")
     p.add_argument("--log-dir", metavar="DIR",
                    help="folder for the MCAP logs (default: $LOGS_DIRECTORY, else [log] dir)")
