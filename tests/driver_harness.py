@@ -11,10 +11,12 @@ import time
 
 import pytest
 from can_board_sim import CANBoardSim
+from canopen_sim import CANopenRigSim
 from rt100_board_sim import RT100BoardSim
 
 from shovel.drivers import rt100_protocol as proto
 from shovel.drivers.can_io import CANIODriver
+from shovel.drivers.canopen_io import CANopenDriver
 from shovel.drivers.loopback import LoopbackDriver
 from shovel.drivers.rt100_serial import RT100SerialDriver
 
@@ -157,7 +159,49 @@ class CANHarness(RealTimeHarness):
         return self.sim.drive(axis)
 
 
-HARNESSES = {"loopback": LoopbackHarness, "serial": SerialHarness, "can": CANHarness}
+class CANopenHarness(RealTimeHarness):
+    """The CANopen driver against a simulated CiA 401 module and CiA 406 encoders (the
+    canopen library's LocalNodes) on a virtual bus of its own."""
+
+    kind = "canopen"
+    # a frozen encoder that keeps answering is not detectable from 0x6004 alone (no sample
+    # counter in CiA 406's position value): no "stale" here; the stall check catches it
+    supports = {"disconnect", "jump", "stuck"}
+
+    def make(self, initial_counts=None, **options):
+        channel = f"shovel-co-test-{next(_channels)}"
+        self.sim = CANopenRigSim(self.cfg, channel, initial_counts)
+        # the module's own watchdog long: a zero the driver failed to send must not be
+        # hidden by it (test_canopen_io.py tests the watchdog itself)
+        options.setdefault("module_watchdog_ms", 5000)
+        options.setdefault("timeout_s", 0.2)      # the nodes are threads on a busy machine
+        options.setdefault("max_age_s", 0.3)
+        options.setdefault("heartbeat_timeout_s", 0.5)
+        self.driver = CANopenDriver(self.cfg, interface="virtual", channel=channel, **options)
+        return self.driver
+
+    def inject(self, fault, axis=None):
+        if fault == "disconnect":
+            self.sim.cut = True
+        elif fault == "jump":
+            self.sim.jump(axis)
+        elif fault == "stuck":
+            self.sim.stick(axis)
+        else:
+            raise ValueError(fault)
+
+    def clear(self):
+        self.sim.heal()
+
+    def actuator(self, axis):
+        t_end = time.monotonic() + 0.5         # frames in flight reach the module
+        while self.sim.drive(axis) != 0.0 and time.monotonic() < t_end:
+            time.sleep(0.002)
+        return self.sim.drive(axis)
+
+
+HARNESSES = {"loopback": LoopbackHarness, "serial": SerialHarness, "can": CANHarness,
+             "canopen": CANopenHarness}
 
 
 def harness_params() -> list:
