@@ -4,7 +4,9 @@
 
 Prints median and p99 of the time of ``read()`` + ``write()`` for each back end, and the
 same exchange done by hand on the bare transport (pyserial transactions, python-can
-frames) as the peer: the difference is the cost of the driver and its safety layer. The
+frames; for CANopen the SYNC, TPDOs, RPDO and heartbeat) as the peer: the difference is the
+cost of the driver and its safety layer. The CANopen row runs against the canopen library's
+LocalNodes (tests/canopen_sim.py) beside the hand-made CAN layout's board. The
 serial rows run against the simulated boards with 9600-baud line timing (a pty has none)
 and without; the predicted cycle is :func:`shovel.drivers.rt100_protocol.serial_rate`.
 """
@@ -25,6 +27,7 @@ from _machine import cpu_model  # bench/_machine.py, beside this file
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from can_board_sim import CANBoardSim  # noqa: E402
+from canopen_sim import CANopenRigSim  # noqa: E402
 from rt100_board_sim import RT100BoardSim  # noqa: E402
 
 from shovel.config.rig import load_config  # noqa: E402
@@ -122,6 +125,47 @@ def bench_can(cfg, cycles):
         sim.close()
 
 
+def bench_canopen(cfg, cycles):
+    """The CANopen driver (SYNC, three TPDOs, one RPDO, this host's heartbeat) against the
+    simulated CiA 401 module and CiA 406 encoders; the peer does the same frames on a bare
+    python-can bus (started by the driver, so the nodes are configured and operational)."""
+    import can
+
+    from shovel.drivers.canopen_io import HEARTBEAT_BASE, OPERATIONAL
+
+    ch = f"bench-co-{os.getpid()}"
+    sim = CANopenRigSim(cfg, ch)
+    try:
+        drv = make_driver(cfg, kind="canopen", interface="virtual", channel=ch)
+        t_drv = time_driver(drv, cycles, wave(drv.axes))
+        drv.open()                                # configured and started, then let go of
+        s = drv.settings
+        tpdos = {0x180 + c.encoder_node for c in drv.channels.values()}
+        rpdo = 0x200 + s.io_node
+        beat = HEARTBEAT_BASE + s.master_node
+        bus = can.Bus(interface="virtual", channel=ch)
+        t_raw = []
+        for _ in range(cycles):
+            t = time.perf_counter()
+            bus.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+            bus.send(can.Message(arbitration_id=beat, data=bytes((OPERATIONAL,)),
+                                 is_extended_id=False))
+            got = set()
+            while got != tpdos:
+                m = bus.recv(timeout=0.05)
+                if m is None:
+                    break
+                if m.arbitration_id in tpdos:
+                    got.add(m.arbitration_id)
+            bus.send(can.Message(arbitration_id=rpdo, data=bytes(7), is_extended_id=False))
+            t_raw.append(time.perf_counter() - t)
+        bus.shutdown()
+        drv.close()
+        return t_drv, t_raw
+    finally:
+        sim.close()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=300)
@@ -141,6 +185,9 @@ def main() -> int:
     drv_c, raw_c = bench_can(cfg, a.cycles)
     rows.append(("can (virtual bus, sync, 3 axes)", stats(drv_c), None))
     rows.append(("  peer: bare python-can, same frames", stats(raw_c), None))
+    drv_o, raw_o = bench_canopen(cfg, a.cycles)
+    rows.append(("canopen (virtual bus, SYNC + 3 TPDO + RPDO)", stats(drv_o), None))
+    rows.append(("  peer: bare python-can, same frames", stats(raw_o), None))
     machine = f"{os.cpu_count()} x {cpu_model()}, Python {platform.python_version()}"
     if a.json:
         print(json.dumps({"machine": machine, "serial_rate": rate.to_json(),
