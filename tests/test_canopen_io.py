@@ -326,3 +326,31 @@ def test_synchronous_rpdo_applies_at_the_next_sync(rig):
     assert sim.terminal(0x6411, 2) == 0 and sim.rpdos >= 1    # received, held for the SYNC
     drv.read()
     assert eventually(lambda: sim.terminal(0x6411, 2) == round(0.5 * 32767))
+
+
+# -- the daemon's loop on the CANopen rig ---------------------------------------------------
+@pytest.mark.slow
+def test_the_control_loop_keeps_the_module_alive_and_a_fault_lets_its_watchdog_fire(rig, cfg):
+    """The real fixed-rate loop (daemon/loop.py) on the CANopen rig: its cycles are the
+    module's heartbeat (no watchdog event over many 100 ms windows); an EMCY is a loop fault
+    (device_emergency, published), after which the loop does no I/O at all, so the module's
+    own watchdog zeroes the outputs a second time, by itself."""
+    from test_loop import PointController
+
+    from shovel.daemon.lifecycle import Lifecycle
+    from shovel.daemon.loop import ControlLoop, Mode
+
+    sim, drv = rig()
+    faults = []
+    loop = ControlLoop(cfg, drv, PointController(cfg), Lifecycle(tolerance=0.5),
+                       publish_fault=lambda b: faults.append(b) or True)
+    loop.start()
+    loop.run(duration=0.6)
+    assert loop.mode is Mode.IDLE and loop.cycle >= 10
+    assert sim.syncs >= loop.cycle and sim.heartbeat_events == 0
+    assert sim.state(IO) == "OPERATIONAL"
+    sim.emergency(IO, 0x2310)
+    loop.run(duration=0.3)
+    assert loop.mode is Mode.FAULT and b"device_emergency" in faults[-1]
+    assert eventually(lambda: sim.heartbeat_events == 1, timeout=2.0)
+    assert sim.state(IO) == "PRE-OPERATIONAL" and sim.drive("shoulder") == 0.0
