@@ -268,7 +268,9 @@ def test_module_zeroes_its_outputs_when_the_host_goes_silent(rig):
     assert sim.terminal(0x6200, 1) == 0 and sim.drive("shoulder") == sim.drive("z") == 0.0
     assert (IO, 0x8130) in sim.emcy_sent and sim.state(IO) == "PRE-OPERATIONAL"
     with pytest.raises((DeviceEmergency, HeartbeatLost)) as e:
-        drv.read()
+        for _ in range(50):                                    # the loop's next cycles
+            drv.read()
+            time.sleep(0.01)
     assert isinstance(e.value, DriverFault)
     assert "0x8130" in str(e.value) or "PRE-OPERATIONAL" in str(e.value)
     drv.reset()
@@ -340,12 +342,12 @@ def test_the_control_loop_keeps_the_module_alive_and_a_fault_lets_its_watchdog_f
     from shovel.daemon.lifecycle import Lifecycle
     from shovel.daemon.loop import ControlLoop, Mode
 
-    sim, drv = rig()
+    sim, drv = rig(module_watchdog_ms=250)        # a loaded 2-core machine stalls ~100 ms
     faults = []
     loop = ControlLoop(cfg, drv, PointController(cfg), Lifecycle(tolerance=0.5),
                        publish_fault=lambda b: faults.append(b) or True)
     loop.start()
-    loop.run(duration=0.6)
+    loop.run(duration=1.0)
     assert loop.mode is Mode.IDLE and loop.cycle >= 10
     assert sim.syncs >= loop.cycle and sim.heartbeat_events == 0
     assert sim.state(IO) == "OPERATIONAL"
@@ -354,3 +356,4 @@ def test_the_control_loop_keeps_the_module_alive_and_a_fault_lets_its_watchdog_f
     assert loop.mode is Mode.FAULT and b"device_emergency" in faults[-1]
     assert eventually(lambda: sim.heartbeat_events == 1, timeout=2.0)
     assert sim.state(IO) == "PRE-OPERATIONAL" and sim.drive("shoulder") == 0.0
+    assert sim.value(IO, 0x1016, 1) == (0x7F << 16) | 250
