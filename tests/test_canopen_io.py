@@ -342,13 +342,16 @@ def test_the_control_loop_keeps_the_module_alive_and_a_fault_lets_its_watchdog_f
     from shovel.daemon.lifecycle import Lifecycle
     from shovel.daemon.loop import ControlLoop, Mode
 
-    sim, drv = rig(module_watchdog_ms=250)        # a loaded 2-core machine stalls ~100 ms
+    # a loaded 2-core machine stalls threads ~100-300 ms: the simulated nodes' heartbeat
+    # threads as much as the loop, so both watchdogs get room (what is tested is that the
+    # loop's cycles keep the module alive, not how fast a loss is seen)
+    sim, drv = rig(module_watchdog_ms=250, heartbeat_timeout_s=1.0)
     faults = []
     loop = ControlLoop(cfg, drv, PointController(cfg), Lifecycle(tolerance=0.5),
                        publish_fault=lambda b: faults.append(b) or True)
     loop.start()
     loop.run(duration=1.0)
-    assert loop.mode is Mode.IDLE and loop.cycle >= 10
+    assert loop.mode is Mode.IDLE and loop.cycle >= 10, faults
     assert sim.syncs >= loop.cycle and sim.heartbeat_events == 0
     assert sim.state(IO) == "OPERATIONAL"
     sim.emergency(IO, 0x2310)
