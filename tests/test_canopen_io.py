@@ -38,8 +38,11 @@ def rig(cfg):
                              channels=channels if sim_channels is None else sim_channels)
         if before is not None:
             before(sim)
-        options.setdefault("timeout_s", 0.2)          # the nodes are threads on a busy machine
-        options.setdefault("heartbeat_timeout_s", 0.3)
+        # the nodes are threads on a busy 2-core machine, stalled 100-300 ms at times: the
+        # tests give every watchdog room (a test of a limit sets its own)
+        options.setdefault("timeout_s", 0.2)
+        options.setdefault("heartbeat_timeout_s", 0.6)
+        options.setdefault("module_watchdog_ms", 400)
         drv = CANopenDriver(cfg, interface="virtual", channel=ch, channels=channels, **options)
         made.append((sim, drv))
         return sim, drv
@@ -164,7 +167,7 @@ def test_startup_configures_pdos_and_watchdog_by_sdo(rig):
         [4, 0x64110110, 0x64110210, 0x62000108, 0x21010110]
     assert sim.value(IO, 0x1401, 1) & (1 << 31)               # RPDO2 switched off
     # the hardware watchdog: this host's heartbeat consumed, error values all zero
-    assert sim.value(IO, 0x1016, 1) == (0x7F << 16) | 100
+    assert sim.value(IO, 0x1016, 1) == (0x7F << 16) | 400   # the fixture's watchdog time
     assert [sim.value(IO, 0x6443, k) for k in (1, 2)] == [1, 1]
     assert [sim.value(IO, 0x6444, k) for k in (1, 2)] == [0, 0]
     assert sim.value(IO, 0x6206, 1) == 0xFF and sim.value(IO, 0x6207, 1) == 0
@@ -263,7 +266,7 @@ def test_module_zeroes_its_outputs_when_the_host_goes_silent(rig):
     assert sim.terminal(0x6200, 1) == 0b11
     t0 = drv._last_beat                                        # the loop froze after this
     assert eventually(lambda: sim.heartbeat_events == 1, timeout=2.0)
-    assert time.monotonic() - t0 >= 0.099                      # not before 100 ms
+    assert time.monotonic() - t0 >= 0.399                      # not before its 400 ms
     assert sim.terminal(0x6411, 2) == 0 and sim.terminal(0x2101, 1) == 0
     assert sim.terminal(0x6200, 1) == 0 and sim.drive("shoulder") == sim.drive("z") == 0.0
     assert (IO, 0x8130) in sim.emcy_sent and sim.state(IO) == "PRE-OPERATIONAL"
