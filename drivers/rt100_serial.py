@@ -583,6 +583,7 @@ class RT100SerialDriver(SafeDriver):
             yield {**progress, "counts": {axis: pos}, "moving": moving}
 
     def _home_steps(self) -> Generator[dict, None, dict]:
+        """:meth:`_homing` with a job's patience (:data:`JOB_RETRIES`)."""
         self._patience = JOB_RETRIES
         try:
             return (yield from self._homing())
@@ -637,6 +638,7 @@ class RT100SerialDriver(SafeDriver):
 
     def _jog_steps(self, axis: str, counts: int, seconds: float
                    ) -> Generator[dict, None, dict]:
+        """:meth:`_jogging` with a job's patience (:data:`JOB_RETRIES`)."""
         self._patience = JOB_RETRIES
         try:
             return (yield from self._jogging(axis, counts, seconds))
