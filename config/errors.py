@@ -27,12 +27,19 @@ The tree (codes in brackets)::
      ├── DriverFault [driver_fault]
      │    ├── NotOpen [driver_not_open]
      │    ├── LinkLost [link_lost]
+     │    │    └── HeartbeatLost [heartbeat_lost]
+     │    ├── DeviceEmergency [device_emergency]
+     │    ├── DeviceRefused [device_refused]
      │    ├── ProtocolError [protocol_error]
      │    ├── StaleReading [stale_reading]
      │    ├── EncoderJump [encoder_jump]
      │    ├── AxisStalled [axis_stalled]
      │    ├── InvalidCommand [invalid_command]
-     │    └── FaultLatched [fault_latched]
+     │    ├── FaultLatched [fault_latched]
+     │    ├── StopFailed [stop_failed]
+     │    ├── MovedAfterStop [moved_after_stop]
+     │    ├── LinkTooSlow [link_too_slow]
+     │    └── HomingFailed [homing_failed]
      ├── IdentError
      │    ├── IdentRefused [ident_refused]
      │    ├── IdentAborted [ident_aborted]
@@ -178,6 +185,26 @@ class LinkLost(DriverFault):
     code = "link_lost"
 
 
+class HeartbeatLost(LinkLost):
+    """A CANopen node's heartbeat stopped, or it reports a state other than OPERATIONAL
+    (it rebooted, or its own watchdog took it out of operation)."""
+
+    code = "heartbeat_lost"
+
+
+class DeviceEmergency(DriverFault):
+    """A CANopen node sent an emergency (EMCY) frame: the device reports an error."""
+
+    code = "device_emergency"
+
+
+class DeviceRefused(DriverFault):
+    """A device refused its configuration at start-up (a CANopen SDO abort, or a node that
+    is not the device profile expected); it was not started."""
+
+    code = "device_refused"
+
+
 class ProtocolError(DriverFault):
     """The hardware answered, but not with what the protocol allows (garbage, bad ack)."""
 
@@ -212,6 +239,30 @@ class FaultLatched(DriverFault):
     """A write after a fault, before ``reset()``; outputs stay at zero."""
 
     code = "fault_latched"
+
+
+class StopFailed(DriverFault):
+    """A stop the hardware did not acknowledge, however often it was repeated."""
+
+    code = "stop_failed"
+
+
+class MovedAfterStop(DriverFault):
+    """An axis went on moving after an acknowledged stop (the stop did not take)."""
+
+    code = "moved_after_stop"
+
+
+class LinkTooSlow(DriverFault):
+    """The link, as measured, cannot sustain the loop's step for these axes."""
+
+    code = "link_too_slow"
+
+
+class HomingFailed(DriverFault):
+    """The homing procedure could not finish (an axis never came to rest at its stop)."""
+
+    code = "homing_failed"
 
 
 # -- identification (report ch. 3) --------------------------------------------------------

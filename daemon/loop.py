@@ -44,7 +44,7 @@ import numpy as np
 
 from shovel.daemon.jsonio import encode as _encode
 from shovel.daemon.lifecycle import Action, Lifecycle, Mode, Verdict
-from shovel.daemon.requests import serve_requests
+from shovel.daemon.requests import job_phase, job_write, serve_requests
 
 
 @dataclass
@@ -270,6 +270,8 @@ class ControlLoop:
         self.plane = np.zeros(len(self.plane_axes))
         self.hold_point: np.ndarray | None = None
         self.goal: dict | None = None
+        self.job = None                    # the driver's homing or jog in progress
+        self.job_state: dict | None = None  # its progress (the state's "job"), kept after it
         self.field = None
         self.faults = 0
         self.lateness = Percentiles()
@@ -320,6 +322,7 @@ class ControlLoop:
         self.controller.reset(counts)
         self._hold_at(self._measured_plane())
         t = self.clock()
+        self.lifecycle.homed = self.driver.homed
         self.lifecycle.ready(t)
         if self.notifier is not None:
             self.notifier.ready(self.status_line())
@@ -381,7 +384,10 @@ class ControlLoop:
     def _read(self, cy: Cycle) -> None:
         """Read the encoders (no I/O at all in fault: the link may be gone). A failed
         read, a reading outside the travel, an unhealthy driver or a log not being
-        written is the cycle's fault (entered after the requests)."""
+        written is the cycle's fault (entered after the requests). While the driver
+        homes or jogs, a step of that instead (:func:`~shovel.daemon.requests.job_phase`)."""
+        if job_phase(self, cy):
+            return
         if self.lifecycle.mode is Mode.FAULT:
             return
         try:
@@ -434,7 +440,9 @@ class ControlLoop:
 
     def _write(self, cy: Cycle) -> None:
         """Write the inputs, or zeros while the lifecycle says so (nothing at all in
-        fault); a failed write is a fault."""
+        fault, nothing while the driver homes or jogs); a failed write is a fault."""
+        if job_write(self, cy):
+            return
         lc = self.lifecycle
         if lc.mode is not Mode.FAULT:
             try:
@@ -577,6 +585,7 @@ class ControlLoop:
                 "goal": dict(self.goal) if self.goal is not None else None,
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,
                 "faults": self.faults, "fault": self.lifecycle.fault_kind,
+                "homed": self.lifecycle.homed, "job": self.job_state,
                 "log_lag_ms": _ms(self.log_lag()) if self.log_lag is not None else None}
 
     def healthy(self) -> bool:
