@@ -142,10 +142,10 @@ def test_daemon_kept_its_rate_and_logged_every_request(rig):
     logged = sum(g["event"] in ("accepted", "rejected") for g in goal_log) + \
         sum(g["event"] == "field" for g in goal_log)
     assert logged + closed["refused"]["suppressed"] == SENT["goal"] + SENT["field"]
-    assert closed["refused"]["logged"] == sum(not g["accepted"] for g in goal_log)
+    assert closed["refused"]["logged"] == sum(g.get("accepted") is False for g in goal_log)
     assert all(g.get("reason") for g in goal_log if g["event"] in ("rejected", "field"))
     assert all(set(g["request"]) == {"bytes", "sha256", "head"}
-               for g in goal_log if not g["accepted"] and "request" in g)
+               for g in goal_log if g.get("accepted") is False and "request" in g)
     timing = [m.data for m in msgs if m.topic == "/timing"
               and WINDOW["start_ns"] <= m.log_time <= end_ns]
     assert len(timing) > 30

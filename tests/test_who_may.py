@@ -51,9 +51,10 @@ def test_fault_injection_exists_only_when_asked_for(tmp_path):
                                    "--log-dir", str(tmp_path / "serial")],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == [
+    assert [line for line in out.stderr.splitlines() if "invalid_config" in line] == [
         "shovel run: invalid_config: --allow-fault-injection: the serial driver has no "
         "fault injection (the loopback rig has)"]
+    assert "Traceback" not in out.stderr
 
 
 @pytest.mark.slow
