@@ -39,13 +39,13 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
 
     cfg = load_config()
     models = load_models(cfg.models_path, axes=list(cfg.axes))
-    fld = parse_field({"bounds": [-10, -120, 10, -20],
-                       "obstacles": [{"min": [-2, -80], "max": [2, -60]},
-                                     {"min": [3, -100], "max": [5, -85]}]})
-    route = np.array([[-6.0, -70.0], [-2, -80], [2, -80], [6.0, -70.0]])
+    fld = parse_field({"bounds": [-10, 150, 10, 250],
+                       "obstacles": [{"min": [-2, 190], "max": [2, 210]},
+                                     {"min": [3, 170], "max": [5, 185]}]})
+    route = np.array([[-6.0, 200.0], [-2, 190], [2, 190], [6.0, 200.0]])
     ctl = PlaneController(cfg, models, horizon=horizon, control_horizon=horizon, cost=cost)
-    init = {"shoulder": route[0, 0] / ctl.upc["shoulder"], "z": route[0, 1] / ctl.upc["z"],
-            "elbow": 0.0}
+    init = {"shoulder": cfg.axes["shoulder"].to_counts(route[0, 0]),
+            "z": cfg.axes["z"].to_counts(route[0, 1]), "elbow": 0.0}
     plant = LoopbackPlant(models, 0.001, init)
     ctl.reset(plant.counts())
     ctl.set_route(route, fld)

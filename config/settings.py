@@ -552,6 +552,11 @@ class MPCConfig:
     """reference method of §7.1: 1, 2 or 3 (App. C: 2)"""
     cost: str = setting("l2", choice, options=("l1", "l2"))
     """l2 (quadratic) | l1 (the report's ``min W . |R - Y|``); l2"""
+    form: str = setting("auto", choice, options=("auto", "dense", "sparse"))
+    """the QP's form (docs/mpc.md): ``dense`` (states eliminated, PIQP's dense solver),
+    ``sparse`` (states kept as variables, PIQP's sparse solver: grows linearly in Np),
+    ``auto``: dense below ``SPARSE_FROM_HORIZON`` predicted steps (planning/control/mpc.py,
+    measured by bench/mpc.py), sparse from there; auto"""
     reduction: int | str | Mapping[str, int | str] = setting(2, _reduction)
     """controller model order per axis (§6 "model"): an order, ``{z = 2, ...}`` or
     ``"none"`` (the full App. D models); 2"""

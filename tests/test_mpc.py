@@ -189,3 +189,70 @@ def test_options_validated(cfg, models):
         _controller(cfg, models, cost="l3")
     with pytest.raises(InvalidConfig, match="reference"):
         _controller(cfg, models, reference=4)
+
+
+# -- the two forms of the QP (dense condensed, sparse multistage) -----------------------
+def _two_forms(cfg, models, **kw):
+    from shovel.planning.coarse.field import parse_field
+    fld = parse_field({"bounds": [-10, 150, 10, 250],
+                       "obstacles": [{"min": [-2, 190], "max": [2, 210]},
+                                     {"min": [3, 170], "max": [5, 185]}]})
+    route = np.array([[-6.0, 200.0], [-2, 190], [2, 190], [6.0, 200.0]])
+    ctls = {f: _controller(cfg, models, form=f, **kw) for f in ("dense", "sparse")}
+    init = {"shoulder": cfg.axes["shoulder"].to_counts(route[0, 0]),
+            "z": cfg.axes["z"].to_counts(route[0, 1]), "elbow": 0.0}
+    plant = LoopbackPlant(models, 0.001, init)
+    for c in ctls.values():
+        c.reset(plant.counts())
+        c.set_route(route, fld)
+    return ctls, plant
+
+
+@pytest.mark.parametrize("cost, horizon, control, reduction", [
+    ("l2", 5, 5, 2), ("l2", 20, 8, 2), ("l2", 12, 12, "none"), ("l1", 5, 5, 2),
+    ("l1", 20, 20, 2)])
+def test_sparse_and_dense_forms_agree(cfg, models, cost, horizon, control, reduction):
+    """Same plant, same readings: the multistage QP's optimum is the condensed one's
+    (the dense objective at the sparse solution within PIQP's tolerance, feasible), so
+    the applied inputs agree (l2: strictly convex; l1: up to the LP's ties)."""
+    ctls, plant = _two_forms(cfg, models, cost=cost, horizon=horizon,
+                             control_horizon=control, reduction=reduction)
+    dense, sparse = ctls["dense"].mpc, ctls["sparse"].mpc
+    assert (dense.form, sparse.form) == ("dense", "sparse")
+    worst_du = worst_gap = 0.0
+    for _ in range(120):
+        cnt = plant.counts()
+        st = {f: c.step(cnt) for f, c in ctls.items()}
+        assert st["dense"].status == st["sparse"].status == "solved"
+        plant.step(st["dense"].inputs, ctls["dense"].dt)
+        ctls["sparse"].u_prev = dict(ctls["dense"].u_prev)
+        q = dense.qp_data()
+        xd = np.asarray(dense.solver.result.x)
+        xs = np.asarray(sparse.solver.result.x)[:xd.size]
+
+        def f(x, q=q):
+            return 0.5 * x @ q["P"] @ x + q["c"] @ x
+
+        scale = max(1.0, abs(f(xd)), float(np.abs(q["c"]).max()))
+        worst_gap = max(worst_gap, abs(f(xs) - f(xd)) / scale)
+        assert np.all(q["G"] @ xs <= q["h_u"] + 1e-5) and np.all(xs >= q["x_l"] - 1e-6)
+        worst_du = max(worst_du, max(abs(st["dense"].inputs[a] - st["sparse"].inputs[a])
+                                     for a in ctls["dense"].plane))
+        # predictions apart by a fraction of a step's travel (a flat optimum's spread)
+        spread = np.abs(st["sparse"].predicted - st["dense"].predicted) \
+            / ctls["dense"].step_distance
+        assert spread.max() < 0.5
+    assert worst_gap < 1e-5
+    assert worst_du < 0.1
+
+
+def test_form_auto_by_horizon(cfg, models):
+    from shovel.planning.control.mpc import SPARSE_FROM_HORIZON
+
+    for cost, n in SPARSE_FROM_HORIZON.items():
+        assert _controller(cfg, models, cost=cost, horizon=n).mpc.form == "sparse"
+        if n > 1:
+            assert _controller(cfg, models, cost=cost, horizon=n - 1).mpc.form == "dense"
+    assert _controller(cfg, models, horizon=30, form="dense").mpc.form == "dense"
+    with pytest.raises(InvalidConfig, match="form"):
+        _controller(cfg, models, form="banded")

@@ -33,7 +33,7 @@ from shovel.config.validate import number, read_table
 from shovel.planning.control.corridor import Corridors, route_corridors
 from shovel.planning.control.estimator import KalmanFilter, rest_state
 from shovel.planning.control.models import AxisModel, load_models
-from shovel.planning.control.mpc import PlaneMPC
+from shovel.planning.control.mpc import plane_mpc
 from shovel.planning.control.reduction import controller_models
 from shovel.planning.control.reference import _steps, horizon_corners, reference_points
 
@@ -221,7 +221,7 @@ class PlaneController:
         if rows == self._rows_in_use:
             return
         P = self.plane
-        self.mpc = PlaneMPC([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
+        self.mpc = plane_mpc([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
                              for a in P], self.settings, rows + 2 * len(P), self.step_distance,
                             np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
                             np.array([self.rate_max[a] for a in P]))

@@ -305,6 +305,7 @@ class PlaneMPC:
         self.x_u[:self.nU] = np.repeat(self.u_max, self.Nc)
         self.h_u[self.r_corr:self.r_abs] = 1e6
         self._corr_key: tuple | None = None
+        self._G_dirty = False
         self._normals = np.zeros((self.Np, self.R, self.d))
 
     def _setup_piqp(self) -> None:
@@ -332,15 +333,6 @@ class PlaneMPC:
                 "x_l": self.x_l.copy(), "x_u": self.x_u.copy()}
 
     # -- per-step data -------------------------------------------------------------------
-    def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
-        d, Nc = self.d, self.Nc
-        lo = np.repeat(-self.rate_max, Nc)
-        hi = np.repeat(self.rate_max, Nc)
-        first = np.arange(d) * Nc
-        lo[first] += u_prev
-        hi[first] += u_prev
-        self.h_l[:d * Nc], self.h_u[:d * Nc] = lo, hi
-
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
         """Install the corridor normals ``(Np, R, d)`` (rows of ``G``); True if changed.
 
@@ -357,6 +349,48 @@ class PlaneMPC:
         self._G_dirty = True
         return True
 
+    def _per_step_data(self) -> None:
+        """Index arrays and blocks that let :meth:`solve` update every vector with a few
+        whole-array operations (the step's Python time is what the loop pays besides
+        the solver: ``bench/mpc.py`` prints the ratio)."""
+        d, Np, Nc = self.d, self.Np, self.Nc
+        self._first = np.arange(d) * Nc
+        self._rate_lo = np.repeat(-self.rate_max, Nc)
+        self._rate_hi = np.repeat(self.rate_max, Nc)
+        self._free = np.empty((Np, d))
+        s = self.settings
+        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0)
+        H = np.zeros((d * Nc, d * Np))
+        for a in range(d):
+            H[a * Nc:(a + 1) * Nc, a * Np:(a + 1) * Np] = \
+                2.0 * (self.Gam[a] / self.sigma[a]).T * self.w
+        self._H = H
+        self._c_dist = 2.0 * s.input_weight * np.tile(self.mult, d)
+        if self.l1:
+            Kw, r = self.tracked.size, self.r_abs
+            tp, ep, gp = [], [], []
+            for a in range(d):
+                tp.append(r + a * 2 * Kw + np.arange(Kw))
+            r += 2 * Kw * d
+            for a in range(d):
+                ep.append(r + a * 2 * Nc + np.arange(Nc))
+            r += 2 * Nc * d
+            for a in range(d):
+                gp.append(r + a * 2 * Nc)
+            self._tp = np.concatenate(tp)
+            self._ep = np.concatenate(ep)
+            self._gp = np.array(gp)
+            self.h_u[self._gp[0]:] = 0.0
+
+    def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
+        if not hasattr(self, "_first"):
+            self._per_step_data()
+        n = self.d * self.Nc
+        self.h_l[:n] = self._rate_lo
+        self.h_u[:n] = self._rate_hi
+        self.h_l[self._first] += u_prev
+        self.h_u[self._first] += u_prev
+
     def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
               offsets: np.ndarray) -> MPCSolution:
         """Update the vectors for this step and solve.
@@ -366,60 +400,397 @@ class PlaneMPC:
         matching the installed normals.
         """
         t0 = time.perf_counter()
-        d, Np, Nc = self.d, self.Np, self.Nc
-        free = np.stack([self.F[a] @ z[a] for a in range(d)], axis=1)        # (Np, d)
+        d, Nc = self.d, self.Nc
+        free = self._free
+        for a in range(d):
+            free[:, a] = self.F[a] @ z[a]
         err = (free - refs) / self.sigma                                   # (Np, d)
-        dist = np.array([float(za[-1]) for za in z])
+        dist = np.array([za[-1] for za in z], dtype=float)
         c = self.c0.copy()
+        h_u = self.h_u
         if self.l1:
-            r, Kw = self.r_abs, self.tracked.size
-            for a in range(d):
-                self.h_u[r:r + Kw] = -err[self.tracked, a]
-                self.h_u[r + Kw:r + 2 * Kw] = err[self.tracked, a]
-                r += 2 * Kw
-            for a in range(d):                                           # |u + dist|
-                self.h_u[r:r + Nc] = -dist[a]
-                self.h_u[r + Nc:r + 2 * Nc] = dist[a]
-                r += 2 * Nc
-            for a in range(d):                                           # |rate|
-                e0 = np.zeros(Nc)
-                e0[0] = u_prev[a]
-                self.h_u[r:r + Nc] = e0
-                self.h_u[r + Nc:r + 2 * Nc] = -e0
-                r += 2 * Nc
+            et = err[self.tracked].T.ravel()
+            Kw = self.tracked.size
+            tp = self._tp
+            h_u[tp] = -et
+            h_u[tp + Kw] = et
+            dr = np.repeat(dist, Nc)
+            h_u[self._ep] = -dr
+            h_u[self._ep + Nc] = dr
+            h_u[self._gp] = u_prev
+            h_u[self._gp + Nc] = -u_prev
         else:
-            s = self.settings
-            for a in range(d):
-                Ga = self.Gam[a] / self.sigma[a]
-                e0 = np.zeros(Nc)
-                e0[0] = u_prev[a]
-                c[a * Nc:(a + 1) * Nc] = 2.0 * Ga.T @ (self.w * err[:, a]) \
-                    + 2.0 * s.input_weight * self.mult * dist[a] \
-                    - 2.0 * s.rate_weight * self.Dm.T @ e0
+            c[:d * Nc] = self._H @ err.T.ravel() + self._c_dist * np.repeat(dist, Nc)
+            c[self._first] -= 2.0 * self.settings.rate_weight * u_prev
         self._c = c
         self._set_rate_bounds(u_prev)
-        corr_free = np.einsum("jka,ja->jk", self._normals, free)
-        self.h_u[self.r_corr:self.r_abs] = (offsets - corr_free).ravel()
-        if getattr(self, "_G_dirty", False):
-            self.solver.update(c=c, G=self.G, h_l=self.h_l, h_u=self.h_u)
+        h_u[self.r_corr:self.r_abs] = (offsets - np.einsum("jka,ja->jk", self._normals,
+                                                           free)).ravel()
+        if self._G_dirty:
+            self.solver.update(c=c, G=self.G, h_l=self.h_l, h_u=h_u)
             self._G_dirty = False
         else:
-            self.solver.update(c=c, h_l=self.h_l, h_u=self.h_u)
+            self.solver.update(c=c, h_l=self.h_l, h_u=h_u)
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
+        return self._solution(status, free, t0, t1, t2)
+
+    def _solution(self, status, free: np.ndarray, t0: float, t1: float, t2: float,
+                  ) -> MPCSolution:
+        """The step's :class:`MPCSolution` from PIQP's result (``free``: the outputs'
+        free response, dense form; the sparse form passes its constant output part)."""
+        d, Nc = self.d, self.Nc
         res = self.solver.result
-        x = np.asarray(res.x)
-        ok = status == self._solved_ok and bool(np.all(np.isfinite(x)))
-        U = x[:d * Nc].reshape(d, Nc).T if ok else np.full((Nc, d), np.nan)
+        x = res.x
+        ok = status == self._solved_ok and bool(np.isfinite(x).all())
         if ok:
-            U = np.clip(U, self.u_min, self.u_max)
-            pred = free + np.einsum("ajc,ca->ja", self.Gam, U)
-            slack = float(np.max(x[self.iS:self.iS + self.block[-1] + 1], initial=0.0))
+            U = np.clip(x[:d * Nc].reshape(d, Nc).T, self.u_min, self.u_max)
+            pred = self._predicted(x, U, free)
+            slack = float(x[self.iS:self.iS + self.block[-1] + 1].max())
+            slack = max(slack, 0.0)
+            state = "solved"
         else:
-            pred = np.full((Np, d), np.nan)
+            U = np.full((Nc, d), np.nan)
+            pred = np.full((self.Np, d), np.nan)
             slack = float("nan")
-        return MPCSolution(u=U[0].copy(), sequence=U, status="solved" if ok else
-                           str(status).split(".")[-1].lower(), ok=ok, slack=slack,
+            state = str(status).split(".")[-1].lower()
+        return MPCSolution(u=U[0].copy(), sequence=U, status=state, ok=ok, slack=slack,
                            iterations=int(res.info.iter), solve_ms=1e3 * (t2 - t1),
                            update_ms=1e3 * (t1 - t0), predicted=pred)
+
+    def _predicted(self, x: np.ndarray, U: np.ndarray, free: np.ndarray) -> np.ndarray:
+        return free + np.einsum("ajc,ca->ja", self.Gam, U)
+
+
+
+def _integrator_direction(A: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """A state direction ``e`` with ``A e = e`` and ``C e = 1``: moving the whole
+    prediction by ``p e`` moves every output by ``p`` and keeps the model's equations.
+    Zero if the model has no integrator."""
+    _, sv, vt = np.linalg.svd(A - np.eye(A.shape[0]))
+    e = vt[-1]
+    e_out = float(C @ e)
+    if sv[-1] <= 1e-9 * max(1.0, sv[0]) and abs(e_out) > 1e-12:
+        return e / e_out
+    return np.zeros(A.shape[0])
+
+
+def _without_disturbance(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray) -> tuple:
+    """``(A, B, C, b_d, c_d)``: the augmented model with its disturbance state (constant
+    over the horizon, :mod:`.estimator`) taken out as a known input, so the multistage QP
+    carries ``nz - 1`` states a step: ``x+ = A x + B u + b_d d``, ``y = C x + c_d d``.
+    A model whose last state is not such a constant keeps every state (``b_d = 0``)."""
+    Az, Bz, Cz = (np.asarray(m, dtype=float) for m in (Az, Bz, Cz))
+    n = Az.shape[0]
+    last = np.zeros(n)
+    last[-1] = 1.0
+    if n > 1 and np.array_equal(Az[-1], last) and Bz[-1, 0] == 0.0:
+        return Az[:-1, :-1], Bz[:-1, :], Cz[:, :-1], Az[:-1, -1].copy(), float(Cz[0, -1])
+    return Az, Bz, Cz, np.zeros(n), 0.0
+
+
+class SparsePlaneMPC(PlaneMPC):
+    """The same QP in multistage form: the states are variables, PIQP's sparse solver (§5).
+
+    The decision vector is the dense form's followed by the predicted augmented states::
+
+        v = [ U | s | t | e | g | Z ]     Z = z_a,1 .. z_a,Np per axis
+
+    with the model as equality rows ``z_a,j+1 = Az z_a,j + Bz u_a,j`` (``b`` holds
+    ``Az z_a,0`` and is updated every step), the outputs ``y_a,j = Cz z_a,j`` in the cost
+    and in the corridor rows. Every matrix is banded in ``j``: the KKT system grows
+    linearly in ``Np`` where the condensed one grows as ``Np^3``. Same costs, same
+    constraints, same slack blocking as :class:`PlaneMPC`, so the optimum is the same
+    (the tests compare the two). The matrices are built once per shape, in compressed
+    columns; a new corridor rewrites only the values of its rows (same pattern: zero
+    normal components are stored), every step updates ``c``, ``b``, ``h_l``, ``h_u``.
+    """
+
+    def _layout(self) -> None:
+        super()._layout()
+        self.nz = [int(Az.shape[0]) for Az, _, _ in self._aug]
+        self.iZ = self.n
+        self.zoff = self.iZ + np.concatenate([[0], np.cumsum(np.array(self.nz) * self.Np)])
+        self.n = int(self.zoff[-1])
+        self.p = self.n - self.iZ                                      # equality rows
+
+    def _predictions(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                     ) -> None:
+        split = [_without_disturbance(*m) for m in augmented]
+        self._aug = [(A, B, C) for A, B, C, _, _ in split]
+        self._bd = [m[3] for m in split]
+        self._cd = np.array([m[4] for m in split])
+        self._has_d = [m[0].shape[0] < np.asarray(aug[0]).shape[0]
+                       for m, aug in zip(split, augmented, strict=True)]
+        super()._predictions(augmented)
+        self._shift = [_integrator_direction(A, C[0]) for A, _, C in self._aug]
+        self._reach = [np.abs(G[self.w > 0]).sum(axis=1) for G in self.Gam]
+
+    def _zcols(self, a: int) -> np.ndarray:
+        """``(Np, nz_a)`` column of each state component of axis ``a`` at each step."""
+        return self.zoff[a] + np.arange(self.Np * self.nz[a]).reshape(self.Np, self.nz[a])
+
+    def _constraint_rows(self) -> None:
+        """``G`` (rate, corridor, l1 rows) and ``A`` (the model) as triplets, then in
+        compressed columns with the corridor values' positions remembered."""
+        d, Np, Nc, R = self.d, self.Np, self.Nc, self.R
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+
+        def put(r, c, v):
+            r, c = np.broadcast_arrays(np.asarray(r), np.asarray(c))
+            rows.append(r.ravel())
+            cols.append(c.ravel())
+            vals.append(np.broadcast_to(np.asarray(v, float), r.shape).ravel())
+
+        ar = np.arange(Nc)
+        for a in range(d):                                          # rate rows: Dm U_a
+            put(a * Nc + ar, a * Nc + ar, 1.0)
+            put(a * Nc + ar[1:], a * Nc + ar[:-1], -1.0)
+        jr = self.r_corr + np.arange(Np * R)
+        put(jr, self.iS + np.repeat(self.block, R), -1.0)            # corridor slacks
+        self._corr_at = sum(v.size for v in vals)
+        self._corr_nz = []
+        for a in range(d):                                          # corridor: n . Cz z
+            nzi = np.flatnonzero(self._aug[a][2][0])
+            self._corr_nz.append(nzi)
+            zc = self._zcols(a)[:, nzi]                               # (Np, k)
+            r = (self.r_corr + np.arange(Np)[:, None] * R + np.arange(R)[None, :])
+            put(r[:, :, None], zc[:, None, :], 0.0)
+        self._corr_n = sum(v.size for v in vals) - self._corr_at
+        if self.l1:
+            self._l1_rows(put)
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        v = np.concatenate(vals)
+        order = np.lexsort((r, c))
+        where = np.empty_like(order)
+        where[order] = np.arange(order.size)
+        self._corr_pos = where[self._corr_at:self._corr_at + self._corr_n]
+        self._G_data = v[order]
+        self._G_indices = r[order].astype(np.int32)
+        self._G_indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=self.n))]
+                                        ).astype(np.int32)
+        self.G = self._csc_G()
+        # the model: z_j - Az z_j-1 - Bz u_blk(j-1) = (Az z_0 for j = 1, else 0)
+        A = np.zeros((self.p, self.n))
+        blk = np.minimum(np.arange(Np), Nc - 1)
+        for a in range(d):
+            Az, Bz, _ = self._aug[a]
+            nz, zc = self.nz[a], self._zcols(a)
+            r0 = self.zoff[a] - self.iZ
+            for j in range(Np):
+                rr = slice(r0 + j * nz, r0 + (j + 1) * nz)
+                A[rr, zc[j]] = np.eye(nz)
+                if j:
+                    A[rr, zc[j - 1]] = -Az
+                A[rr, a * Nc + blk[j]] = -Bz[:, 0]
+        import scipy.sparse as sp
+
+        self.A = sp.csc_matrix(A)
+        self.b = np.zeros(self.p)
+        self.P = np.zeros((self.n, self.n))
+        self.c0 = np.zeros(self.n)
+
+    def _csc_G(self):
+        import scipy.sparse as sp
+
+        return sp.csc_matrix((self._G_data, self._G_indices, self._G_indptr),
+                             shape=(self.m, self.n))
+
+    def _l1_rows(self, put) -> None:
+        """``|.|`` by slacks as in the dense form, the tracking rows on the states."""
+        d, Nc = self.d, self.Nc
+        Kw = self.tracked.size
+        r = self.r_abs
+        kk = np.arange(Kw)
+        for a in range(d):
+            Cz = self._aug[a][2][0] / self.sigma[a]
+            nzi = np.flatnonzero(Cz)
+            zc = self._zcols(a)[self.tracked][:, nzi]                       # (Kw, k)
+            for sign in (1.0, -1.0):
+                put((r + kk)[:, None], zc, sign * Cz[nzi][None, :])
+                put(r + kk, self.iT + a * Kw + kk, -1.0)
+                r += Kw
+        ar = np.arange(Nc)
+        for base in (self.iE, self.iG):
+            for a in range(d):
+                for sign in (1.0, -1.0):
+                    put(r + ar, a * Nc + ar, sign)
+                    if base == self.iG:
+                        put(r + ar[1:], a * Nc + ar[:-1], -sign)
+                    put(r + ar, base + a * Nc + ar, -1.0)
+                    r += Nc
+
+    def _l1_cost(self) -> None:
+        s, d = self.settings, self.d
+        ws = np.repeat(self.w[None, :], d, axis=0)
+        c0 = self.c0
+        c0[self.iT:self.iT + self.nT] = ws[:, self.tracked].ravel()
+        c0[self.iE:self.iE + self.nE] = s.input_weight * np.tile(self.mult, d)
+        c0[self.iG:self.iG + self.nG] = s.rate_weight
+        c0[self.iS:self.iS + self.nS] = s.slack_weight
+
+    def _l2_cost(self) -> None:
+        s, P, Nc, nS = self.settings, self.P, self.Nc, self.nS
+        for a in range(self.d):
+            cols = slice(a * Nc, (a + 1) * Nc)
+            P[cols, cols] = 2.0 * s.input_weight * np.diag(self.mult) \
+                + 2.0 * s.rate_weight * self.Dm.T @ self.Dm
+            Cz = self._aug[a][2][0]
+            CC = np.outer(Cz, Cz) / self.sigma[a] ** 2
+            zc = self._zcols(a)
+            for j in range(self.Np):
+                if self.w[j] > 0:
+                    P[np.ix_(zc[j], zc[j])] = 2.0 * self.w[j] * CC
+        P[self.iS:self.iS + nS, self.iS:self.iS + nS] = 2.0 * s.slack_quadratic * np.eye(nS)
+        self.c0[self.iS:self.iS + nS] = s.slack_weight
+
+    def _bounds(self) -> None:
+        super()._bounds()
+        self.x_l[self.iZ:] = -np.inf                                  # states are free
+        self.x_u[self.iT:self.iZ] = 1e3         # finite from the set-up: _abs_bounds
+
+    def _setup_piqp(self) -> None:
+        """PIQP's sparse solver, set up once; ``update()`` with same-pattern data."""
+        import piqp
+        import scipy.sparse as sp
+
+        self.P_csc = sp.csc_matrix(np.triu(self.P))
+        self.solver = piqp.SparseSolver()
+        st = self.solver.settings
+        st.verbose = False
+        st.max_iter = self.settings.max_iter
+        st.eps_abs, st.eps_rel = PIQP_EPS_ABS, PIQP_EPS_REL
+        # the duality gap at the residuals' tolerance: the multistage LP's gap stalls
+        # near 1e-7 absolute (rounding over the longer KKT system) where PIQP's default
+        # 1e-8 + 1e-9 |objective| ran out the iteration budget on a solved problem
+        st.eps_duality_gap_abs, st.eps_duality_gap_rel = PIQP_EPS_ABS, PIQP_EPS_REL
+        st.compute_timings = False
+        self._set_rate_bounds(np.zeros(self.d))
+        self.solver.setup(self.P_csc, self.c0.copy(), self.A, self.b, self.G, self.h_l,
+                          self.h_u, self.x_l, self.x_u)
+        self._solved_ok = piqp.PIQP_SOLVED
+        # per-step scratch: the state columns' cost rows and the tracked columns
+        self._Cz = [self._aug[a][2][0] for a in range(self.d)]
+
+    def qp_data(self) -> dict:
+        """As :meth:`PlaneMPC.qp_data`, plus the equality rows ``A v = b`` (the model);
+        ``P`` and ``G`` dense (for the peers of ``bench/mpc.py``)."""
+        return {"P": self.P.copy(), "c": getattr(self, "_c", self.c0).copy(),
+                "G": self.G.toarray(), "h_l": self.h_l.copy(), "h_u": self.h_u.copy(),
+                "x_l": self.x_l.copy(), "x_u": self.x_u.copy(), "A": self.A.toarray(),
+                "b": self.b.copy()}
+
+    def _abs_bounds(self, z: list[np.ndarray], refs: np.ndarray, u_prev: np.ndarray,
+                    dist: np.ndarray) -> None:
+        """Upper bounds on the l1 slacks that no feasible point reaches (the inputs are
+        hard-bounded, so ``|y_j - r_j|``, ``|u + d|`` and ``|du|`` are): they change
+        nothing in the optimum but keep the interior point from starting the slacks of a
+        tiny weight (W1's 1e-5) at 1e4 and crawling back (PIQP hit its iteration budget
+        on the free states' problem without them)."""
+        Kw, Nc = self.tracked.size, self.Nc
+        for a in range(self.d):
+            ulim = max(abs(self.u_min[a]), abs(self.u_max[a]))
+            free = self.F[a][self.tracked] @ z[a]
+            reach = self._reach[a] * ulim
+            self.x_u[self.iT + a * Kw:self.iT + (a + 1) * Kw] = \
+                (np.abs(free - refs[self.tracked, a]) + reach) / self.sigma[a] + 1.0
+            self.x_u[self.iE + a * Nc:self.iE + (a + 1) * Nc] = ulim + abs(dist[a]) + 1.0
+            self.x_u[self.iG + a * Nc:self.iG + (a + 1) * Nc] = 2.0 * ulim + 1.0
+            self.x_u[self.iG + a * Nc] = ulim + abs(u_prev[a]) + 1.0
+
+    def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
+        """Install the corridor normals ``(Np, R, d)``: only the corridor rows' values of
+        ``G`` change (``n_jka Cz_a``); True if changed."""
+        if key is not None and key == self._corr_key:
+            return False
+        vals = [(normals[:, :, a][:, :, None] * self._aug[a][2][0][self._corr_nz[a]]
+                 [None, None, :]).ravel() for a in range(self.d)]
+        self._G_data[self._corr_pos] = np.concatenate(vals)
+        self.G = self._csc_G()
+        self._normals = normals.copy()
+        self._corr_key = key
+        self._G_dirty = True
+        return True
+
+    def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
+              offsets: np.ndarray) -> MPCSolution:
+        """As :meth:`PlaneMPC.solve`: the same arguments, the same solution."""
+        t0 = time.perf_counter()
+        d, Np, Nc = self.d, self.Np, self.Nc
+        dist = np.array([float(za[-1]) for za in z])
+        c = self.c0.copy()
+        s = self.settings
+        # the prediction relative to where the outputs are now (along the integrator):
+        # the QP's numbers stay the size of the horizon's travel, not of the position
+        xs = [z[a][:-1] if self._has_d[a] else z[a] for a in range(d)]
+        p0 = np.array([float(self._Cz[a] @ xs[a]) if self._shift[a].any() else 0.0
+                       for a in range(d)])
+        if self.l1:
+            self._abs_bounds(z, refs, u_prev, dist)
+        out = p0 + self._cd * dist                       # constant part of every output
+        refs = refs - out
+        offsets = offsets - self._normals @ out
+        r0 = 0
+        for a in range(d):
+            A = self._aug[a][0]
+            nz = self.nz[a]
+            dterm = self._bd[a] * dist[a]
+            self.b[r0:r0 + nz * Np] = np.tile(dterm, Np)
+            self.b[r0:r0 + nz] += A @ (xs[a] - p0[a] * self._shift[a])
+            r0 += nz * Np
+        if self.l1:
+            h_u, Kw = self.h_u, self.tracked.size
+            ra = (refs[self.tracked] / self.sigma).T.ravel()
+            h_u[self._tp] = ra
+            h_u[self._tp + Kw] = -ra
+            dr = np.repeat(dist, Nc)
+            h_u[self._ep] = -dr
+            h_u[self._ep + Nc] = dr
+            h_u[self._gp] = u_prev
+            h_u[self._gp + Nc] = -u_prev
+        else:
+            for a in range(d):
+                c[a * Nc:(a + 1) * Nc] = 2.0 * s.input_weight * self.mult * dist[a]
+                c[a * Nc] -= 2.0 * s.rate_weight * u_prev[a]
+                zc = self._zcols(a)
+                c[zc] = (-2.0 * self.w * refs[:, a] / self.sigma[a] ** 2)[:, None] \
+                    * self._Cz[a][None, :]
+        self._c = c
+        self._set_rate_bounds(u_prev)
+        self.h_u[self.r_corr:self.r_abs] = offsets.ravel()
+        x_u = self.x_u if self.l1 else None
+        if self._G_dirty:
+            self.solver.update(c=c, b=self.b, G=self.G, h_l=self.h_l, h_u=self.h_u, x_u=x_u)
+            self._G_dirty = False
+        else:
+            self.solver.update(c=c, b=self.b, h_l=self.h_l, h_u=self.h_u, x_u=x_u)
+        t1 = time.perf_counter()
+        status = self.solver.solve()
+        t2 = time.perf_counter()
+        return self._solution(status, out, t0, t1, t2)
+
+    def _predicted(self, x: np.ndarray, U: np.ndarray, out: np.ndarray) -> np.ndarray:
+        return np.stack([x[self._zcols(a)] @ self._Cz[a] for a in range(self.d)],
+                        axis=1) + out
+
+
+#: per cost, from this many predicted steps ``form = "auto"`` takes the sparse form: where
+#: it was the faster in bench/mpc.py (the l1 LP's condensed rows are dense in U early)
+SPARSE_FROM_HORIZON = {"l2": 10, "l1": 4}
+
+
+def plane_mpc(augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+              settings: MPCConfig, rows_per_step: int, sigma: np.ndarray,
+              u_min: np.ndarray, u_max: np.ndarray, rate_max: np.ndarray) -> PlaneMPC:
+    """The plane QP in the form ``[mpc] form`` asks for (``auto``: by the horizon)."""
+    form = getattr(settings, "form", "auto")
+    if form == "auto":
+        form = "sparse" if settings.horizon >= SPARSE_FROM_HORIZON[settings.cost] else "dense"
+    cls = SparsePlaneMPC if form == "sparse" else PlaneMPC
+    mpc = cls(augmented, settings, rows_per_step, sigma, u_min, u_max, rate_max)
+    mpc.form = form
+    return mpc
