@@ -1,14 +1,16 @@
-"""Per-step time of the MPC: PIQP (dense, updated in place) vs OSQP, and the l1 LP by HiGHS.
+"""Per-step time of the MPC: PIQP dense (condensed) vs sparse (multistage) vs OSQP vs HiGHS.
 
-For Np = Nc in 1, 2, 5, 10, 20, 50 the closed loop runs on the loopback plant (full App. D
-models, whole-count encoders) around a two-box field with the corridor constraints
-active. Every step's QP is also handed to OSQP (set up once, warm-started, updated with
-the same vectors) and, for the l1 cost, the LP to HiGHS through scipy.optimize.linprog —
-the stand-in for the report's lpsolve, which took 1–10 s per step (figs. 7.2–7.5).
-Accuracy: the relative objective gap to PIQP's optimum, the largest difference of the
-applied input.
+For each cost and Np = Nc (default 5 and 50) and each form of the QP (``[mpc] form``:
+dense, sparse; ``auto`` is the one the controller picks) the closed loop runs on the
+loopback plant (full App. D models, whole-count encoders) around a two-box field inside
+the axes' travel with the corridor constraints active. Every step's QP, in the row's form,
+is also handed to OSQP (sparse matrices, set up once, warm-started, updated with the same
+vectors) and, for the l1 cost, the LP to HiGHS through scipy.optimize.linprog — the
+stand-in for the report's lpsolve, which took 1–10 s per step (figs. 7.2–7.5). Accuracy:
+the relative objective gap to PIQP's optimum, the largest difference of the applied input.
+After the table, the ratios issue 18 names (one run: this machine's speed varies).
 
-    .venv/bin/python bench/mpc.py [--steps 300] [--horizons 1,2,5,10,20,50]
+    .venv/bin/python bench/mpc.py [--steps 300] [--horizons 5,50] [--forms dense,sparse]
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ def objective(q: dict, x: np.ndarray) -> float:
     return float(0.5 * x @ q["P"] @ x + q["c"] @ x)
 
 
-def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
+def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto") -> dict:
     import osqp
     import scipy.sparse as sp
     from scipy.optimize import linprog
@@ -43,7 +45,8 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
                        "obstacles": [{"min": [-2, 190], "max": [2, 210]},
                                      {"min": [3, 170], "max": [5, 185]}]})
     route = np.array([[-6.0, 200.0], [-2, 190], [2, 190], [6.0, 200.0]])
-    ctl = PlaneController(cfg, models, horizon=horizon, control_horizon=horizon, cost=cost)
+    ctl = PlaneController(cfg, models, horizon=horizon, control_horizon=horizon, cost=cost,
+                          form=form)
     init = {"shoulder": cfg.axes["shoulder"].to_counts(route[0, 0]),
             "z": cfg.axes["z"].to_counts(route[0, 1]), "elbow": 0.0}
     plant = LoopbackPlant(models, 0.001, init)
@@ -64,9 +67,10 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
         x_piqp = np.asarray(ctl.mpc.solver.result.x).copy()
         f_piqp = objective(q, x_piqp)
         n = q["c"].size
-        A = sp.csc_matrix(np.vstack([q["G"], np.eye(n)]))
-        lo = np.r_[q["h_l"], q["x_l"]]
-        hi = np.r_[q["h_u"], q["x_u"]]
+        Aeq, beq = q.get("A", np.zeros((0, n))), q.get("b", np.zeros(0))
+        A = sp.csc_matrix(np.vstack([q["G"], Aeq, np.eye(n)]))
+        lo = np.r_[q["h_l"], beq, q["x_l"]]
+        hi = np.r_[q["h_u"], beq, q["x_u"]]
         lo, hi = np.maximum(lo, -1e30), np.minimum(hi, 1e30)
         same = solver is not None and A.nnz == pattern[0].size and \
             np.array_equal(A.indices, pattern[0]) and np.array_equal(A.indptr, pattern[1])
@@ -91,7 +95,9 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
             bounds = list(zip(q["x_l"], [None if np.isinf(v) else v for v in q["x_u"]],
                               strict=True))
             t0 = time.perf_counter()
-            lp = linprog(q["c"], A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
+            eq = {"A_eq": sp.csc_matrix(Aeq), "b_eq": beq} if beq.size else {}
+            lp = linprog(q["c"], A_ub=sp.csc_matrix(A_ub), b_ub=b_ub, bounds=bounds,
+                         method="highs", **eq)
             highs_ms.append(1e3 * (time.perf_counter() - t0))
             if lp.status == 0:
                 gap_highs.append(abs(lp.fun - f_piqp) / max(1.0, abs(f_piqp)))
@@ -102,7 +108,8 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
         return (float(np.median(a)), float(np.percentile(a, 99))) if a.size else (np.nan,
                                                                                   np.nan)
 
-    return {"Np": horizon, "cost": cost, "vars": ctl.mpc.n, "rows": ctl.mpc.m,
+    return {"Np": horizon, "cost": cost, "form": ctl.mpc.form, "vars": ctl.mpc.n,
+            "rows": ctl.mpc.m + getattr(ctl.mpc, "p", 0),
             "piqp": stats(piqp_ms), "step": stats(step_ms), "osqp": stats(osqp_ms),
             "highs": stats(highs_ms),
             "gap_osqp": max(gap_osqp, default=np.nan), "gap_highs": max(gap_highs,
@@ -114,28 +121,69 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--horizons", default="1,2,5,10,20,50")
+    ap.add_argument("--horizons", default="5,50")
     ap.add_argument("--costs", default="l2,l1")
+    ap.add_argument("--forms", default="dense,sparse")
     ap.add_argument("--no-peers", action="store_true", help="PIQP only")
     args = ap.parse_args()
     print(f"# machine: {cpu_model()}, {os.cpu_count()} cores, Python "
-          f"{platform.python_version()}; {args.steps} closed-loop steps per row")
-    print("| cost | Np=Nc | vars x rows | PIQP solve median / p99 (ms) | controller step "
-          "median / p99 (ms) | OSQP median / p99 (ms) | PIQP speed-up (median) | "
+          f"{platform.python_version()}; {args.steps} closed-loop steps per row; load "
+          f"average {os.getloadavg()[0]:.1f}")
+    print("| cost | Np=Nc | form | vars x rows | PIQP solve median / p99 (ms) | controller "
+          "step median / p99 (ms) | step / solve (median) | OSQP median / p99 (ms) | "
           "HiGHS median / p99 (ms) | max rel. objective gap OSQP / HiGHS | "
           "max input diff OSQP / HiGHS |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = {}
+    from shovel.planning.control.mpc import SPARSE_FROM_HORIZON
+
     for cost in args.costs.split(","):
         for h in (int(v) for v in args.horizons.split(",")):
-            r = run(h, cost, args.steps, not args.no_peers)
-            sp = r["osqp"][0] / r["piqp"][0] if r["piqp"][0] > 0 else np.nan
-            hi = "–" if cost == "l2" else f"{r['highs'][0]:.3f} / {r['highs'][1]:.3f}"
-            gh = "–" if cost == "l2" else f"{r['gap_highs']:.1e}"
-            dh = "–" if cost == "l2" else f"{r['du_highs']:.1e}"
-            print(f"| {cost} | {h} | {r['vars']} x {r['rows']} | {r['piqp'][0]:.3f} / "
-                  f"{r['piqp'][1]:.3f} | {r['step'][0]:.3f} / {r['step'][1]:.3f} | "
-                  f"{r['osqp'][0]:.3f} / {r['osqp'][1]:.3f} | {sp:.1f}x | {hi} | "
-                  f"{r['gap_osqp']:.1e} / {gh} | {r['du_osqp']:.1e} / {dh} |", flush=True)
+            for form in args.forms.split(","):
+                r = run(h, cost, args.steps, not args.no_peers, form)
+                rows[cost, h, form] = r
+                hi = "–" if cost == "l2" else f"{r['highs'][0]:.3f} / {r['highs'][1]:.3f}"
+                gh = "–" if cost == "l2" else f"{r['gap_highs']:.1e}"
+                dh = "–" if cost == "l2" else f"{r['du_highs']:.1e}"
+                auto = "sparse" if h >= SPARSE_FROM_HORIZON[cost] else "dense"
+                mark = " (auto)" if form == auto else ""
+                print(f"| {cost} | {h} | {form}{mark} | {r['vars']} x {r['rows']} | "
+                      f"{r['piqp'][0]:.3f} / {r['piqp'][1]:.3f} | {r['step'][0]:.3f} / "
+                      f"{r['step'][1]:.3f} | {r['step'][0] / r['piqp'][0]:.2f}x | "
+                      f"{r['osqp'][0]:.3f} / {r['osqp'][1]:.3f} | {hi} | "
+                      f"{r['gap_osqp']:.1e} / {gh} | {r['du_osqp']:.1e} / {dh} |", flush=True)
+    ratios(rows, SPARSE_FROM_HORIZON)
+
+
+def ratios(rows: dict, sparse_from: dict) -> None:
+    """The targets of issue 18 as ratios of this run's rows (the form ``auto`` picks)."""
+    def auto(cost, h):
+        form = "sparse" if h >= sparse_from[cost] else "dense"
+        return rows.get((cost, h, form))
+
+    print()
+    base = auto("l2", 5)
+    if base is None:
+        return
+    lines = []
+    for cost, target in (("l2", 4.0), ("l1", 8.0)):
+        r = auto(cost, 50)
+        if r is not None:
+            lines.append(f"{cost} Np=50 step p99 / l2 Np=5 step p99: "
+                         f"{r['step'][1] / base['step'][1]:.1f}x (target <= {target:g}x)")
+    r = auto("l1", 50)
+    if r is not None and np.isfinite(r["highs"][1]):
+        lines.append(f"l1 Np=50 step p99 / HiGHS p99 on the same LPs: "
+                     f"{r['step'][1] / r['highs'][1]:.2f}x (target < 1)")
+    for cost in ("l2", "l1"):
+        a, d = auto(cost, 5), rows.get((cost, 5, "dense"))
+        if a is not None and d is not None:
+            lines.append(f"{cost} Np=5 auto ({a['form']}) / dense step median: "
+                         f"{a['step'][0] / d['step'][0]:.2f}x (target <= 1)")
+    lines.append(f"l2 Np=5 controller step / PIQP solve (median): "
+                 f"{base['step'][0] / base['piqp'][0]:.2f}x (target <= 2)")
+    for line in lines:
+        print("- " + line)
 
 
 if __name__ == "__main__":

@@ -71,3 +71,21 @@ def test_bad_arguments(kw):
     with pytest.raises(InvalidConfig):
         reference_points(ROUTE, kw.get("method", 2), P0, kw.get("step", 1.0),
                          kw.get("horizon", 5))
+
+
+def test_plan_horizon_is_the_checked_functions():
+    """The controller's one-call path gives what reference_points and horizon_corners
+    give, for every method, on random routes (per-axis and scalar step distances)."""
+    from shovel.planning.control.reference import (horizon_corners, plan_horizon,
+                                                   reference_points, route_steps)
+    rng = np.random.default_rng(18)
+    for _ in range(200):
+        d = int(rng.integers(2, 4))
+        route = np.cumsum(rng.normal(0, 1.5, size=(int(rng.integers(1, 6)), d)), axis=0)
+        pos = rng.normal(0, 1, size=d)
+        sd = rng.uniform(0.2, 1.0, size=d) if rng.random() < 0.7 else float(rng.uniform(0.2, 1))
+        Np = int(rng.integers(1, 12))
+        for method in (1, 2, 3):
+            refs, corners = plan_horizon(route, route_steps(route, sd), pos, sd, Np, method)
+            np.testing.assert_allclose(refs, reference_points(route, method, pos, sd, Np))
+            np.testing.assert_array_equal(corners, horizon_corners(route, pos, sd, Np))

@@ -35,7 +35,7 @@ from shovel.planning.control.estimator import KalmanFilter, rest_state
 from shovel.planning.control.models import AxisModel, load_models
 from shovel.planning.control.mpc import plane_mpc
 from shovel.planning.control.reduction import controller_models
-from shovel.planning.control.reference import _steps, horizon_corners, reference_points
+from shovel.planning.control.reference import _steps, plan_horizon, route_steps
 
 
 @dataclass
@@ -168,9 +168,12 @@ class PlaneController:
                                                   s.kalman_disturbance_std)
         self.hold_gain = {a: _lq_gain(self._disc[a], 1.0 / self.upc[a] ** 2, 30.0)
                           for a in self.held}
+        # the rest state is linear in the output: the held axes' targets per unit
+        self._rest_unit = {a: rest_state(self._disc[a], 1.0) for a in self.held}
         self._dt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         # late steps: the ZOH block at a fine step, raised to a power (_filter_matrices)
         self._fine = {a: self._fine_block(a) for a in self.axes}
+        self._filter_block()
 
     def _limits(self, cfg: RigConfig) -> None:
         """Input and rate bounds; each axis's travel per step (the references' spacing,
@@ -190,6 +193,7 @@ class PlaneController:
         self.backoff = np.array([0.5 * abs(self.gain[a]) * self.u_lim * self.dt
                                  + s.backoff_counts * self.upc[a] for a in P])
         self.tolerance = np.array([s.arrive_tolerance_counts * self.upc[a] for a in P])
+        self._slack_tol = 1e-6 * float(np.max(self.step_distance))
         em = s.endstop_margin_counts
         lo = np.array([self.to_units[a](cfg.axes[a].counts_min + em) for a in P])
         hi = np.array([self.to_units[a](cfg.axes[a].counts_max - em) for a in P])
@@ -202,6 +206,7 @@ class PlaneController:
         """No route yet: hold where the first reading says, every input at zero."""
         self.waypoints: np.ndarray | None = None
         self.corridors: Corridors | None = None
+        self._corr_gen = getattr(self, "_corr_gen", 0) + 1
         self.leg = 0
         self.mode = "hold"
         self.hold_point: np.ndarray | None = None
@@ -278,7 +283,9 @@ class PlaneController:
         rows = min(self.obstacle_rows, mins.shape[0])
         self._build_mpc(rows)
         self.waypoints = wp
+        self._along = route_steps(wp, self.step_distance)
         self.corridors = route_corridors(wp, mins, maxs, walls, rows, self.backoff)
+        self._corr_gen += 1
         self.leg = 0
         self.mode = "follow"
 
@@ -331,8 +338,38 @@ class PlaneController:
             self._dt_cache[key] = (Az, np.vstack([P[:n, n:], [[0.0]]]))
         return self._dt_cache[key]
 
+    def _filter_block(self) -> None:
+        """Every axis's filter step as one affine map (the on-time step's whole update):
+        ``z+ = (I - L C)(Az z + Bz u) + L y`` stacked block-diagonally over the axes."""
+        blocks = []
+        for a in self.axes:
+            f = self.filters[a]
+            K = np.eye(f.Az.shape[0]) - f.L @ f.Cz
+            blocks.append((K @ f.Az, K @ f.Bz[:, 0], f.L[:, 0]))
+        n = sum(b[0].shape[0] for b in blocks)
+        M, N, L = np.zeros((n, n)), np.zeros((n, len(blocks))), np.zeros((n, len(blocks)))
+        self._zslices, r = [], 0
+        for i, (Ma, Na, La) in enumerate(blocks):
+            k = Ma.shape[0]
+            M[r:r + k, r:r + k], N[r:r + k, i], L[r:r + k, i] = Ma, Na, La
+            self._zslices.append(slice(r, r + k))
+            r += k
+        self._fblock = (M, N, L)
+        ax = [self.cfg.axes[a] for a in self.axes]
+        self._zero = np.array([c.zero_counts for c in ax], dtype=float)
+        self._upc_v = np.array([c.units_per_count for c in ax], dtype=float)
+
     def _estimate(self, counts: Mapping[str, float], dt: float) -> None:
         late = abs(dt - self.dt) > 0.01 * self.dt
+        if not late:
+            M, N, L = self._fblock
+            y = (np.array([counts[a] for a in self.axes], dtype=float) - self._zero) \
+                * self._upc_v
+            u = np.array([self.u_prev[a] for a in self.axes])
+            z = M @ np.concatenate([self.filters[a].z for a in self.axes]) + N @ u + L @ y
+            for a, sl in zip(self.axes, self._zslices, strict=True):
+                self.filters[a].z = z[sl]
+            return
         for a in self.axes:
             f = self.filters[a]
             y = self.to_units[a](float(counts[a]))
@@ -357,25 +394,33 @@ class PlaneController:
         horizon = self.settings.horizon
         while self.leg < last:
             c = self.waypoints[self.leg + 1]
-            steps = float(_steps(c - p, self.step_distance))
-            inside = bool(self.corridors.contains(self.leg + 1, p, tol=1e-9)[0])
+            steps = float(np.max(np.abs(c - p) / self.step_distance))
             best_leg, best, stall = getattr(self, "_progress", (-1, np.inf, 0))
             stall = 0 if best_leg != self.leg or steps < best else stall + 1
             self._progress = (self.leg, min(steps, best) if best_leg == self.leg else steps,
                               stall)
             stalled = stall >= horizon and steps <= near + horizon
-            if steps <= 1.0 or (inside and (steps <= near or stalled)):
+            # the corridor test only where it can decide (it is the costly part)
+            if steps <= 1.0 or ((steps <= near or stalled) and
+                                self._inside(self.leg + 1, p)):
                 self.leg += 1
             else:
                 break
+
+    def _inside(self, leg: int, p: np.ndarray) -> bool:
+        """Whether ``p`` satisfies every row of leg ``leg``'s corridor."""
+        c = self.corridors
+        return bool(np.all(c.normals[leg] @ p <= c.offsets[leg] + 1e-9))
 
     def _plan_step(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
         Np = self.settings.horizon
         if self.mode == "follow" and self.waypoints is not None:
             self._advance(p)
-            remaining = self.waypoints[self.leg + 1:]
-            refs = reference_points(remaining, self.method, p, self.step_distance, Np)
-            legs = self.leg + horizon_corners(remaining, p, self.step_distance, Np)
+            k = self.leg + 1
+            along = self._along[k:] - self._along[k]
+            refs, corners = plan_horizon(self.waypoints[k:], along, p, self.step_distance,
+                                         Np, self.method)
+            legs = self.leg + corners
             corr = self.corridors
         else:
             if self.hold_point is None:
@@ -389,8 +434,14 @@ class PlaneController:
                                        np.zeros((0, len(p))), self.axis_box,
                                        self._rows_in_use, self.backoff)
                 self.corridors = corr
+                self._corr_gen += 1
                 legs = np.zeros(Np, dtype=int)
-        return refs, corr.normals[legs], corr.offsets[legs], (id(corr),) + tuple(legs)
+        # which corridors (a count, never an id() a new object may reuse) and legs
+        key = (self._corr_gen, legs.tobytes())
+        if key != getattr(self, "_legs_key", None):   # the legs in force changed
+            self._legs_key = key
+            self._legs_rows = corr.normals[legs], corr.offsets[legs]
+        return refs, self._legs_rows[0], self._legs_rows[1], key
 
     def _brake(self) -> np.ndarray:
         """Fallback inputs: the last good sequence shifted, then a ramp down to zero."""
@@ -438,25 +489,26 @@ class PlaneController:
         inputs = {a: float(u[i]) for i, a in enumerate(P)}
         for a in self.held:
             f = self.filters[a]
-            target = rest_state(self._disc[a], self.setpoint.get(a, 0.0))
+            target = self._rest_unit[a] * self.setpoint.get(a, 0.0)
             v = float(-(self.hold_gain[a] @ (f.x - target))[0]) - f.disturbance
-            prev = self.u_prev[a]
-            v = prev + float(np.clip(v - prev, -self.rate_max[a], self.rate_max[a]))
-            inputs[a] = float(np.clip(v, -self.u_lim, self.u_lim))
+            prev, rate = self.u_prev[a], self.rate_max[a]
+            v = prev + min(max(v - prev, -rate), rate)
+            inputs[a] = min(max(v, -self.u_lim), self.u_lim)
         self.u_prev = dict(inputs)
         goal = self.waypoints[-1] if self.waypoints is not None and self.mode == "follow" \
             else (self.hold_point if self.hold_point is not None else p)
         t2 = time.perf_counter()
         slack = 0.0 if sol is None or not sol.ok else sol.slack
+        off = p - goal
         return ControlStep(
             inputs=inputs, plane=p, reference=refs,
             solve_ms=0.0 if sol is None else sol.solve_ms,
             estimate_ms=1e3 * (t1 - t0),
             status=status, fallback=fallback,
-            slack_active=bool(slack > 1e-6 * float(np.max(self.step_distance))),
-            arrived_distance=float(np.linalg.norm(p - goal)),
+            slack_active=slack > self._slack_tol,
+            arrived_distance=math.sqrt(float(off @ off)),
             update_ms=0.0 if sol is None else sol.update_ms, step_ms=1e3 * (t2 - t0),
             slack=slack, iterations=0 if sol is None else sol.iterations, leg=self.leg,
-            arrived=bool(np.all(np.abs(p - goal) <= self.tolerance)),
+            arrived=bool((np.abs(off) <= self.tolerance).all()),
             predicted=None if sol is None else sol.predicted,
             disturbance={a: self.filters[a].disturbance for a in self.axes}, detail=detail)

@@ -357,15 +357,32 @@ class PlaneMPC:
         self._first = np.arange(d) * Nc
         self._rate_lo = np.repeat(-self.rate_max, Nc)
         self._rate_hi = np.repeat(self.rate_max, Nc)
-        self._free = np.empty((Np, d))
+        self._E = np.zeros((d * Nc, d))                   # u_prev onto each first row
+        self._E[self._first, np.arange(d)] = 1.0
         s = self.settings
-        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0)
-        H = np.zeros((d * Nc, d * Np))
+        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0),
+        # as one product with [err (by axis) | dist | u_prev]
+        H = np.zeros((d * Nc, d * Np + 2 * d))
         for a in range(d):
             H[a * Nc:(a + 1) * Nc, a * Np:(a + 1) * Np] = \
                 2.0 * (self.Gam[a] / self.sigma[a]).T * self.w
+            H[a * Nc:(a + 1) * Nc, d * Np + a] = 2.0 * s.input_weight * self.mult
+        H[:, d * Np + d:] = -2.0 * s.rate_weight * self._E
         self._H = H
-        self._c_dist = 2.0 * s.input_weight * np.tile(self.mult, d)
+        self._theta = np.empty(d * Np + 2 * d)
+        # the free response of every axis at once: [F_0 z_0, F_1 z_1, ...] by axis
+        nzs = [f.shape[1] for f in self.F]
+        Fb = np.zeros((d * Np, sum(nzs)))
+        col = 0
+        for a in range(d):
+            Fb[a * Np:(a + 1) * Np, col:col + nzs[a]] = self.F[a]
+            col += nzs[a]
+        self._Fblk = Fb
+        self._dist_at = np.cumsum(nzs) - 1                # each axis's disturbance state
+        G = np.zeros((d * Np, d * Nc))                    # outputs from inputs, by axis
+        for a in range(d):
+            G[a * Np:(a + 1) * Np, a * Nc:(a + 1) * Nc] = self.Gam[a]
+        self._Gblk = G
         if self.l1:
             Kw, r = self.tracked.size, self.r_abs
             tp, ep, gp = [], [], []
@@ -386,10 +403,9 @@ class PlaneMPC:
         if not hasattr(self, "_first"):
             self._per_step_data()
         n = self.d * self.Nc
-        self.h_l[:n] = self._rate_lo
-        self.h_u[:n] = self._rate_hi
-        self.h_l[self._first] += u_prev
-        self.h_u[self._first] += u_prev
+        eu = self._E @ u_prev
+        np.add(self._rate_lo, eu, out=self.h_l[:n])
+        np.add(self._rate_hi, eu, out=self.h_u[:n])
 
     def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
               offsets: np.ndarray) -> MPCSolution:
@@ -400,12 +416,11 @@ class PlaneMPC:
         matching the installed normals.
         """
         t0 = time.perf_counter()
-        d, Nc = self.d, self.Nc
-        free = self._free
-        for a in range(d):
-            free[:, a] = self.F[a] @ z[a]
+        d, Np, Nc = self.d, self.Np, self.Nc
+        zc = np.concatenate(z)
+        free = (self._Fblk @ zc).reshape(d, Np).T                        # (Np, d)
         err = (free - refs) / self.sigma                                   # (Np, d)
-        dist = np.array([za[-1] for za in z], dtype=float)
+        dist = zc[self._dist_at]
         c = self.c0.copy()
         h_u = self.h_u
         if self.l1:
@@ -420,8 +435,11 @@ class PlaneMPC:
             h_u[self._gp] = u_prev
             h_u[self._gp + Nc] = -u_prev
         else:
-            c[:d * Nc] = self._H @ err.T.ravel() + self._c_dist * np.repeat(dist, Nc)
-            c[self._first] -= 2.0 * self.settings.rate_weight * u_prev
+            th = self._theta
+            th[:d * Np] = err.T.ravel()
+            th[d * Np:d * Np + d] = dist
+            th[d * Np + d:] = u_prev
+            c[:d * Nc] = self._H @ th
         self._c = c
         self._set_rate_bounds(u_prev)
         h_u[self.r_corr:self.r_abs] = (offsets - np.einsum("jka,ja->jk", self._normals,
@@ -445,10 +463,9 @@ class PlaneMPC:
         x = res.x
         ok = status == self._solved_ok and bool(np.isfinite(x).all())
         if ok:
-            U = np.clip(x[:d * Nc].reshape(d, Nc).T, self.u_min, self.u_max)
+            U = np.minimum(np.maximum(x[:d * Nc].reshape(d, Nc).T, self.u_min), self.u_max)
             pred = self._predicted(x, U, free)
-            slack = float(x[self.iS:self.iS + self.block[-1] + 1].max())
-            slack = max(slack, 0.0)
+            slack = max(float(x[self.iS:self.iS + self.block[-1] + 1].max()), 0.0)
             state = "solved"
         else:
             U = np.full((Nc, d), np.nan)
@@ -460,7 +477,7 @@ class PlaneMPC:
                            update_ms=1e3 * (t1 - t0), predicted=pred)
 
     def _predicted(self, x: np.ndarray, U: np.ndarray, free: np.ndarray) -> np.ndarray:
-        return free + np.einsum("ajc,ca->ja", self.Gam, U)
+        return free + (self._Gblk @ U.T.ravel()).reshape(self.d, self.Np).T
 
 
 

@@ -76,6 +76,42 @@ def _check(route: np.ndarray, position: np.ndarray, step_distance, horizon: int
     return route, position
 
 
+def plan_horizon(route: np.ndarray, along: np.ndarray, position: np.ndarray,
+                 step_distance: np.ndarray | float, horizon: int, method: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The reference (method 1, 2 or 3) and the corner each step heads to, at once.
+
+    The controller's per-step path (no argument checks: the route was checked when it
+    was set): ``along[m]`` is the steps from ``route[0]`` to ``route[m]`` along the route
+    (``along[0] = 0``, computed once per route), so ``N_m`` costs one displacement.
+    :func:`reference_points` and :func:`horizon_corners` are this with checks.
+    """
+    N = along + float(_steps(route[0] - position, step_distance))
+    last = route.shape[0] - 1
+    corners = np.minimum(np.searchsorted(np.floor(N), np.arange(1, horizon + 1),
+                                         side="left"), last)
+    if method == 2:
+        return route[corners], corners
+    if method == 3:
+        reachable = int(np.count_nonzero(np.floor(N) <= horizon))
+        return np.repeat(route[min(reachable, last)][None, :], horizon, axis=0), corners
+    out = np.empty((horizon, position.shape[0]))
+    q, m = position.copy(), 0
+    for j in range(horizon):
+        # skip corners less than a step ahead: head from q to the corner after them
+        while m < last and _steps(route[m] - q, step_distance) <= 1.0:
+            m += 1
+        n = float(_steps(route[m] - q, step_distance))
+        q = route[m].copy() if n <= 1.0 else q + (route[m] - q) / n
+        out[j] = q
+    return out, corners
+
+
+def route_steps(route: np.ndarray, step_distance: np.ndarray | float) -> np.ndarray:
+    """``along`` of :func:`plan_horizon`: steps from ``route[0]`` to each corner."""
+    return np.concatenate([[0.0], np.cumsum(_steps(np.diff(route, axis=0), step_distance))])
+
+
 def horizon_corners(route: np.ndarray, position: np.ndarray,
                     step_distance: np.ndarray | float, horizon: int) -> np.ndarray:
     """For each horizon step ``j = 1..Np``, the index in ``route`` of the corner it heads to.
