@@ -76,8 +76,12 @@ def test_bad_arguments(kw):
 def test_plan_horizon_is_the_checked_functions():
     """The controller's one-call path gives what reference_points and horizon_corners
     give, for every method, on random routes (per-axis and scalar step distances)."""
-    from shovel.planning.control.reference import (horizon_corners, plan_horizon,
-                                                   reference_points, route_steps)
+    from shovel.planning.control.reference import (
+        horizon_corners,
+        plan_horizon,
+        reference_points,
+        route_steps,
+    )
     rng = np.random.default_rng(18)
     for _ in range(200):
         d = int(rng.integers(2, 4))
