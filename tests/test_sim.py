@@ -101,13 +101,13 @@ def test_turning_route_is_followed_along_its_arcs(cfg, models):
     """With a turning radius the controller follows the smooth route (§4.3), not the
     corner polyline: its reference route is the sampled arcs, and the plant stays near
     them and out of the obstacles."""
-    from shovel.planning.coarse.planner import plan
     from shovel.planning.coarse.turning import sample_route
     from shovel.planning.control.controller import PlaneController
+    from shovel.planning.study.sim import plan_for_control
 
     fld = load_field("narrow-passage")
-    p = plan(fld, radius=1.0)
     ctl = PlaneController(cfg, models)
+    p = plan_for_control(fld, None, None, 0.0, 1.0, ctl.clearance)   # what sim plans
     ctl.set_plan(p)
     assert ctl.waypoints.shape[0] > 3 * p.waypoints.shape[0]
     r = simulate(fld, options=SimOptions(radius=1.0, max_steps=800), cfg=cfg, models=models)
@@ -121,3 +121,33 @@ def test_turning_route_is_followed_along_its_arcs(cfg, models):
     to_polyline = distance_to(sample_route(corners, 0.01))
     # it tracks the arcs (within 0.4 of the radius 1), visibly off the corner polyline
     assert to_arcs.max() < 0.4 < to_polyline.max()
+
+
+@pytest.mark.parametrize("env_name, opts", [
+    ("constrained", {"weights": "W3"}),                  # fig. 7.5's collided W3 run
+    ("unconstrained", {"horizon": 1, "control_horizon": 1}),
+    ("constrained", {"dt": 0.05}),                       # the widest tightening
+])
+def test_study_runs_that_touched_now_keep_clear(env_name, opts):
+    """Issue 18: with the real plant (App. D models, whole counts) these runs of
+    ``shovel study`` touched an obstacle by a fraction of a count on main. Planned with
+    the controller's clearance, the route lies inside every tightened corridor, so the
+    corridors need no slack and the motion between samples stays outside every box."""
+    from shovel.planning.control.controller import PlaneController
+    from shovel.planning.study.sim import plan_for_control
+    from shovel.planning.study.study import default_environment, load_environment
+
+    field, cfg, _ = load_environment(default_environment(), env_name)
+    for plant in ("real", "model"):
+        o = SimOptions(plant=plant, **opts)
+        r = simulate(field, options=o, cfg=cfg)
+        assert r.reached and not r.collided and r.min_clearance > 0, (plant, r.min_clearance)
+    # the structure behind it: every leg of the planned route inside its own corridor
+    ctl = PlaneController(cfg, **{k: v for k, v in opts.items() if k != "dt"},
+                          dt=opts.get("dt"))
+    p = plan_for_control(field, None, None, 0.0, 0.0, ctl.clearance)
+    ctl.set_plan(p)
+    t = np.linspace(0.0, 1.0, 50)[:, None]
+    for leg in range(ctl.waypoints.shape[0] - 1):
+        a, b = ctl.waypoints[leg], ctl.waypoints[leg + 1]
+        assert ctl.corridors.contains(leg, a + t * (b - a), tol=1e-9).all(), leg

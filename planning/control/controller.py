@@ -202,6 +202,17 @@ class PlaneController:
         self.axis_box = np.stack([lo, hi])
         self.obstacle_rows = s.corridor_rows
 
+    @property
+    def clearance(self) -> np.ndarray:
+        """Per plane axis, the room the corridors take off every obstacle (the
+        tightening: half a step's travel at full input plus the encoder quantization and
+        ``backoff_counts``, §6, fig. 6.1). A route planned around the obstacles grown by
+        it (:func:`room_for_control`) lies inside every tightened corridor; a route that
+        touches the obstacles (margin 0) does not, the QP then lives on its slack
+        (one per step, shared by every row) and the motion between samples could cut a
+        corner by a fraction of a count (``shovel study weights``: W3, real plant)."""
+        return self.backoff.copy()
+
     def _clear_route(self) -> None:
         """No route yet: hold where the first reading says, every input at zero."""
         self.waypoints: np.ndarray | None = None
@@ -512,3 +523,13 @@ class PlaneController:
             arrived=bool((np.abs(off) <= self.tolerance).all()),
             predicted=None if sol is None else sol.predicted,
             disturbance={a: self.filters[a].disturbance for a in self.axes}, detail=detail)
+
+
+def room_for_control(field: Any, clearance: np.ndarray) -> Any:
+    """``field`` with every box grown by ``clearance`` per axis, for the planner only:
+    the controller follows the route so planned inside corridors of the field's own
+    boxes, tightened by the same amount (:attr:`PlaneController.clearance`)."""
+    c = np.asarray(clearance, dtype=float)
+    if field is None or np.asarray(field.mins).shape[0] == 0 or not np.any(c > 0):
+        return field
+    return replace(field, mins=np.asarray(field.mins) - c, maxs=np.asarray(field.maxs) + c)

@@ -123,6 +123,34 @@ def signed_clearance(mins: np.ndarray, maxs: np.ndarray, points: np.ndarray,
     return out
 
 
+def plan_for_control(field: Field, start: Any, goal: Any, margin: float, radius: Any,
+                     clearance: np.ndarray) -> Any:
+    """The coarse plan the controller can follow without touching an obstacle (§4, §6).
+
+    Planned around the boxes grown by ``margin`` and then by the controller's
+    ``clearance`` per axis (:attr:`~.controller.PlaneController.clearance`), handed over
+    with the field grown by ``margin`` only: the corridors take the clearance off those
+    boxes again, so the route lies inside every tightened corridor. Where the start or
+    the goal lies within the clearance of a box (no such plan), the plan around the
+    boxes grown by ``margin`` alone, as before.
+    """
+    from dataclasses import replace
+
+    from shovel.config.errors import ShovelError
+    from shovel.planning.coarse.planner import plan as make_plan
+    from shovel.planning.control.controller import room_for_control
+
+    grown = field.grown(margin)
+    # a radius > 0 needs the turning planner; until then plan() refuses it with a typed
+    # error that the command line reports
+    try:
+        room = make_plan(room_for_control(grown, clearance), start, goal, margin=0.0,
+                         radius=radius)
+    except ShovelError:
+        return make_plan(field, start, goal, margin=margin, radius=radius)
+    return replace(room, field=grown)
+
+
 def simulate(field: Field, start: Any = None, goal: Any = None,
              options: SimOptions | None = None, cfg: Any = None, plan: Any = None,
              models: dict | None = None) -> SimResult:
@@ -139,8 +167,9 @@ def simulate(field: Field, start: Any = None, goal: Any = None,
     cfg
         The rig configuration (default ``config/rig.toml``).
     plan
-        A precomputed coarse plan (otherwise ``planner.plan`` with margin and radius), or
-        a ``(K, d)`` array of waypoints to follow around ``field``'s own boxes.
+        A precomputed coarse plan (otherwise :func:`plan_for_control`: margin, radius and
+        the controller's clearance), or a ``(K, d)`` array of waypoints to follow around
+        ``field``'s own boxes.
     models
         The "actual system" models (default: the rig's model file).
     """
@@ -156,20 +185,16 @@ def simulate(field: Field, start: Any = None, goal: Any = None,
     if field.dim != len(cfg.plane):
         raise InvalidConfig(f"field is {field.dim}-D but the rig's plane has "
                             f"{len(cfg.plane)} axes")
-    if plan is None:
-        from shovel.planning.coarse.planner import plan as make_plan
-
-        # a radius > 0 needs the turning planner; until then plan() refuses it with a
-        # typed error that the command line reports
-        plan = make_plan(field, start, goal, margin=o.margin, radius=o.radius)
-    elif isinstance(plan, (np.ndarray, list)):
-        wp = np.atleast_2d(np.asarray(plan, dtype=float))
-        plan = Route(wp, field.grown(o.margin), float(np.sum(np.linalg.norm(
-            np.diff(wp, axis=0), axis=1))))
     models = models or load_models(cfg.models_path, axes=list(cfg.axes))
     ctl = PlaneController(cfg, models, horizon=o.horizon, control_horizon=o.control_horizon,
                           weights=o.weights, reference=o.reference, cost=o.cost, dt=o.dt,
                           **o.mpc)
+    if plan is None:
+        plan = plan_for_control(field, start, goal, o.margin, o.radius, ctl.clearance)
+    elif isinstance(plan, (np.ndarray, list)):
+        wp = np.atleast_2d(np.asarray(plan, dtype=float))
+        plan = Route(wp, field.grown(o.margin), float(np.sum(np.linalg.norm(
+            np.diff(wp, axis=0), axis=1))))
     dt = ctl.dt
     plane = ctl.plane
     wp0 = np.asarray(plan.waypoints, dtype=float)

@@ -280,10 +280,13 @@ def run_case(case: Case, env: Environment) -> dict[str, Any]:
                              control_horizon=case.control_horizon, weights=case.weights,
                              reference=case.reference, cost=case.cost, plant=case.plant,
                              margin=case.margin, max_steps=max_steps)
-        first = simulate(field, options=options, cfg=cfg, plan=plan)
+        # each run plans around the boxes grown by its controller's clearance
+        # (sim.plan_for_control: the tightening depends on the step); ``plan`` sets
+        # the step budget
+        first = simulate(field, options=options, cfg=cfg)
         solve = np.asarray(first.solve_ms, dtype=float)
         for _ in range(env.repeat - 1):
-            again = simulate(field, options=options, cfg=cfg, plan=plan)
+            again = simulate(field, options=options, cfg=cfg)
             if again.steps == first.steps:
                 solve = np.minimum(solve, again.solve_ms)
         result = first.to_json()
