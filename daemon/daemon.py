@@ -359,15 +359,12 @@ class Daemon:
                                 **reply})
                 return reply
             start = prep["start"]
-            plan = self.planner.plan(field=entry_field(field, start, self._travel),
-                                     start=np.asarray(start).tolist(),
-                                     goal=req.target.tolist(),
-                                     margin=self.s.daemon.margin,
-                                     radius=self.s.daemon.radius if req.radius is None
-                                     else req.radius,
-                                     turn=req.turn or self.s.daemon.turn, count_unpruned=False,
-                                     axis_limits=space_of(len(self.cfg.plane)).axis_limits(
-                                         self.cfg))
+            plan = self._plan_for_control(
+                entry_field(field, start, self._travel), start=np.asarray(start).tolist(),
+                goal=req.target.tolist(),
+                radius=self.s.daemon.radius if req.radius is None else req.radius,
+                turn=req.turn or self.s.daemon.turn, count_unpruned=False,
+                axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
             v = self.loop.request("start_goal", goal_id=goal_id, plan=plan,
                                   target=req.target, field=field, start=start)
             if not v.accepted:
@@ -394,6 +391,31 @@ class Daemon:
                         "target": req.target.tolist(), "start": np.asarray(start).tolist(),
                         "accepted": True, "reason": reply["reason"]})
         return reply
+
+    def _plan_for_control(self, field: Any, **kw: Any) -> Any:
+        """The goal's plan, made in the planner process around the boxes grown by the
+        margin and then by the controller's clearance (its corridor tightening:
+        ``PlaneController.clearance``), handed on with the boxes grown by the margin
+        only, so the route lies inside every tightened corridor (issue 18: no slack at
+        the faces, no corner cut between samples). Where that plan does not exist (the
+        rig, or the goal, within the clearance of a box; a gap narrower than it) the plan
+        around the margin alone, as before."""
+        from dataclasses import replace
+
+        from shovel.config.errors import GoalInObstacle, NoPath, StartInObstacle
+        from shovel.planning.control.controller import room_for_control
+
+        margin = self.s.daemon.margin
+        clearance = getattr(self.controller, "clearance", None)
+        if clearance is not None:
+            grown = field.grown(margin)
+            try:
+                planned = self.planner.plan(field=room_for_control(grown, clearance),
+                                            margin=0.0, **kw)
+                return replace(planned, field=grown)
+            except (StartInObstacle, GoalInObstacle, NoPath):
+                pass
+        return self.planner.plan(field=field, margin=margin, **kw)
 
     def _field(self, obj: Any) -> dict:
         from shovel.config.errors import InvalidField, StartInObstacle

@@ -151,3 +151,27 @@ def test_study_runs_that_touched_now_keep_clear(env_name, opts):
     for leg in range(ctl.waypoints.shape[0] - 1):
         a, b = ctl.waypoints[leg], ctl.waypoints[leg + 1]
         assert ctl.corridors.contains(leg, a + t * (b - a), tol=1e-9).all(), leg
+
+
+def _slot_pairs(n: int, seed: int) -> list[tuple[list[float], list[float]]]:
+    """Random start above and goal below the narrow-passage field's slot (seeded)."""
+    rng = np.random.default_rng(seed)
+    return [([float(rng.uniform(0.5, 9.5)), float(rng.uniform(38.0, 46.0))],
+             [float(rng.uniform(0.5, 9.5)), float(rng.uniform(3.0, 20.0))])
+            for _ in range(n)]
+
+
+@pytest.mark.parametrize("start, goal", [([4.7968, 42.9046], [6.27, 5.058])]
+                         + _slot_pairs(5, 18))
+def test_narrow_slot_is_passed_not_livelocked(start, goal):
+    """Issue 18: through the slot of ``narrow-passage`` the route planned at margin 0
+    touches a corner on each side, so its leg's corridor is the leg's own line and,
+    tightened, empty: every step paid slack and the rig stalled in the slot (the daemon
+    ended it with ``no_progress``). Planned with the controller's clearance the leg has
+    room and the run arrives (a bounded run: at most four times the route's steps)."""
+    fld = load_field("narrow-passage")
+    r = simulate(fld, start, goal, options=SimOptions())
+    j = r.to_json()
+    assert j["reached"] and not j["collided"] and j["min_clearance"] > 0 and \
+        j["fallbacks"] == 0, \
+        {k: j[k] for k in ("steps", "min_clearance", "slack_steps", "route")}
