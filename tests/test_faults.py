@@ -208,10 +208,12 @@ def test_no_progress_is_a_fault(tmp_path):
 
 
 def test_goal_through_the_slot_never_hangs(tmp_path):
-    """A goal whose route runs diagonally through the narrow passage's slot: the MPC has
-    been seen to livelock there (solving, commanding, going nowhere). Whatever the
-    controller does, the goal ends — arrived, or a no_progress fault — and never stays
-    ``moving`` past the progress timeout."""
+    """A goal whose route runs diagonally through the narrow passage's slot: the MPC
+    livelocked there (solving, commanding, going nowhere) while the route touched a
+    corner on each side of the slot and its tightened corridor was empty (issue 18). The
+    daemon now plans with the controller's clearance, and the goal arrives; the
+    no_progress fault stays the guard that a goal never stays ``moving`` past the
+    progress timeout."""
     timeout = 3.0
     cfg = rig_file(tmp_path, progress_timeout=str(timeout))
     start, target = [4.796819786168172, 42.9045857072358], [6.269968059589478, 5.058154302548213]
@@ -224,4 +226,4 @@ def test_goal_through_the_slot_never_hangs(tmp_path):
         speed = min(CFG.axes[a].max_velocity for a in CFG.plane)
         end = rec.wait(lambda s: s["mode"] in ("arrived", "fault"),
                        length / speed * 3 + timeout + 5, "the goal's end")
-        assert end["mode"] == "arrived" or end["fault"] == "no_progress", end
+        assert end["mode"] == "arrived", end
