@@ -586,6 +586,36 @@ class BusClient:
                 pass
         return self.session.declare_subscriber(getattr(self.keys, kind), on_sample)
 
+    # -- every rig (a fleet behind a router: shovel watch --all) ---------------------------
+    def subscribe_all(self, kind: str, callback: Callable[[str, dict], None]):
+        """Call ``callback(rig, decoded JSON)`` for each sample on ``shovel/*/kind``."""
+        from shovel.daemon.fleet import rig_of
+
+        def on_sample(sample) -> None:
+            rig = rig_of(str(sample.key_expr))
+            if rig is None:
+                return
+            try:
+                callback(rig, json.loads(sample.payload.to_bytes()))
+            except ValueError:
+                pass
+        return self.session.declare_subscriber(f"shovel/*/{kind}", on_sample)
+
+    def watch_alive(self, on_alive: Callable[[str], None], on_gone: Callable[[str], None]):
+        """Follow every rig's liveliness token ``shovel/*/alive``: ``on_alive(rig)`` for
+        each one there now and each that appears, ``on_gone(rig)`` when one goes."""
+        import zenoh
+
+        from shovel.daemon.fleet import rig_of
+
+        def on_token(sample) -> None:
+            rig = rig_of(str(sample.key_expr))
+            if rig is None:
+                return
+            (on_gone if sample.kind == zenoh.SampleKind.DELETE else on_alive)(rig)
+        return self.session.liveliness().declare_subscriber("shovel/*/alive", on_token,
+                                                            history=True)
+
     def close(self) -> None:
         try:
             self.session.close()

@@ -56,7 +56,7 @@ class DaemonSettings:
     @classmethod
     def from_config(cls, cfg: RigConfig, rig: str | None = None,
                     listen: list[str] | None = None, log_dir: str | None = None,
-                    zenoh_file: str | None = None,
+                    zenoh_file: str | None = None, connect: list[str] | None = None,
                     fault_injection: bool = False) -> DaemonSettings:
         """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``) with these overrides."""
         bus = cfg.bus
@@ -68,7 +68,8 @@ class DaemonSettings:
             listen_eps = None
         else:
             listen_eps = list(bus.listen) if bus.listen is not None else [DEFAULT_ENDPOINT]
-        return cls(rig=rig or cfg.name, listen=listen_eps, connect=list(bus.connect),
+        return cls(rig=rig or cfg.name, listen=listen_eps,
+                   connect=list(connect) if connect else list(bus.connect),
                    log_dir=Path(log_dir or default_dir), zenoh_file=zfile, daemon=cfg.daemon,
                    log=cfg.log, max_obstacles=cfg.limits.max_obstacles, bus=bus,
                    fault_injection=fault_injection)

@@ -83,6 +83,9 @@ class DaemonProcess:
     zenoh_config, client_config
         ``--zenoh-config`` of the daemon (TLS, access control) and the Zenoh
         configuration its clients here use (credentials); None: plain loopback TCP.
+    connect, listen
+        ``--connect`` endpoints (a fleet's router); with ``listen=False`` the daemon gets no
+        ``--listen`` and ``endpoint`` is where its clients reach it (the router).
     args
         More ``shovel run`` options (e.g. ``["--sim-start", "1", "16"]``).
     fault_injection
@@ -93,7 +96,8 @@ class DaemonProcess:
                  rig: str = "rt100", driver: str | None = None, endpoint: str | None = None,
                  env: dict[str, str] | None = None, zenoh_config: str | Path | None = None,
                  client_config: str | Path | None = None,
-                 args: list[str] | None = None, fault_injection: bool = False) -> None:
+                 args: list[str] | None = None, fault_injection: bool = False,
+                 connect: list[str] | None = None, listen: bool = True) -> None:
         self.log_dir = Path(log_dir)
         self.config = config
         self.rig = rig
@@ -103,12 +107,16 @@ class DaemonProcess:
         self.zenoh_config = zenoh_config
         self.client_config = client_config
         self.args = list(args or []) + (["--allow-fault-injection"] if fault_injection else [])
+        self.connect = list(connect or [])
+        self.listen = listen
         self.proc: subprocess.Popen | None = None
         self.stderr_path = self.log_dir / "daemon-stderr.txt"
 
     def command(self) -> list[str]:
         cmd = [sys.executable, "-m", "shovel.daemon", "run", "--log-dir", str(self.log_dir),
-               "--listen", self.endpoint, "--rig", self.rig]
+               "--rig", self.rig] + (["--listen", self.endpoint] if self.listen else [])
+        for ep in self.connect:
+            cmd += ["--connect", ep]
         if self.config is not None:
             cmd += ["--config", str(self.config)]
         if self.driver is not None:
@@ -197,3 +205,82 @@ class DaemonProcess:
                 self.terminate()
             except subprocess.TimeoutExpired:
                 pass
+
+
+class RouterProcess:
+    """``python -m shovel.daemon router`` in a subprocess (a fleet's router in tests), its
+    stderr kept in a file; :meth:`start` again after :meth:`kill` is a router restart."""
+
+    def __init__(self, folder: str | Path, endpoint: str | None = None,
+                 zenoh_config: str | Path | None = None, args: list[str] | None = None) -> None:
+        self.folder = Path(folder)
+        self.endpoint = endpoint or free_endpoint()
+        self.zenoh_config = zenoh_config
+        self.args = list(args or [])
+        self.proc: subprocess.Popen | None = None
+        self.stderr_path = self.folder / "router-stderr.txt"
+        self._stderr = None
+
+    def command(self) -> list[str]:
+        cmd = [sys.executable, "-m", "shovel.daemon", "router", "--listen", self.endpoint]
+        if self.zenoh_config is not None:
+            cmd += ["--zenoh-config", str(self.zenoh_config)]
+        return cmd + self.args
+
+    def start(self, timeout: float = 30.0) -> RouterProcess:
+        """Start it and wait for its ``ready:`` line."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._stderr = open(self.stderr_path, "ab")  # noqa: SIM115 - closed in wait()
+        start = self.stderr_path.stat().st_size
+        self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
+                                     stdout=self._stderr, stderr=self._stderr,
+                                     env={**os.environ, PARENT_ENV: str(os.getpid())})
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if "ready:" in self.stderr()[start:]:
+                return self
+            if self.proc.poll() is not None:
+                raise StartupFailed(f"the router exited with {self.proc.returncode}: "
+                                    f"{self.stderr()[-2000:]}")
+            time.sleep(0.05)
+        self.kill()
+        raise StartupFailed(f"the router did not come up within {timeout:g} s: "
+                            f"{self.stderr()[-2000:]}")
+
+    def stderr(self) -> str:
+        try:
+            return self.stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def wait(self, timeout: float = 20.0) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is not None and self._stderr is not None:
+                self._stderr.close()
+
+    def terminate(self, timeout: float = 20.0) -> int:
+        """SIGTERM, then wait (SIGKILL if it does not end in ``timeout``)."""
+        if self.running():
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+
+    def kill(self) -> None:
+        if self.running():
+            self.proc.kill()
+        if self.proc is not None:
+            self.wait(10)
+
+    def __enter__(self) -> RouterProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.kill()

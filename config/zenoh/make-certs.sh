@@ -9,6 +9,8 @@
 #   CLIENT_CN  common names of client certificates (for mutual TLS; the rig's ACL in
 #              rig-mtls.json5 matches them), e.g. operator viewer
 #
+# SERVER (default rig) names the server's files: SERVER=router writes router.pem/.key for a
+# fleet's router (router-tls.json5), whose RIG_NAMES are then the router's names.
 # Keys are ECDSA P-256, unencrypted (zenoh reads them unattended), mode 0600. Keep ca.key
 # off the rig once the certificates are made. DAYS (default 825) sets the validity.
 set -eu
@@ -19,6 +21,7 @@ fi
 command -v openssl >/dev/null || { echo "$0: needs the openssl command" >&2; exit 2; }
 dir=$1; rig_names=$2; shift 2
 days=${DAYS:-825}
+server=${SERVER:-rig}
 mkdir -p "$dir"
 umask 077
 cd "$dir"
@@ -40,9 +43,9 @@ sign() {  # sign NAME CN EXTENSIONS
     rm -f "$1.csr" "$1.ext"
 }
 
-sign rig rig "subjectAltName=$rig_names\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=serverAuth"
+sign "$server" "$server" "subjectAltName=$rig_names\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=serverAuth"
 for cn in "$@"; do
     sign "$cn" "$cn" "basicConstraints=CA:FALSE\nkeyUsage=digitalSignature\nextendedKeyUsage=clientAuth"
 done
-chmod 644 ca.pem rig.pem
-echo "$dir: ca.pem rig.pem rig.key${*:+ (clients: $*)}" >&2
+chmod 644 ca.pem "$server.pem"
+echo "$dir: ca.pem $server.pem $server.key${*:+ (clients: $*)}" >&2

@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "ident": "shovel.daemon.cli.ident",
     "sim": "shovel.daemon.cli.sim",
     "study": "shovel.daemon.cli.study",
+    "router": "shovel.daemon.cli.router",
 }
 
 

@@ -21,6 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", metavar="ENDPOINT", action="append",
                    help="Zenoh endpoint to listen on (repeatable; default: [bus] listen, "
                         "tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help="Zenoh endpoint to connect to, e.g. a fleet's `shovel router` "
+                        "(repeatable; default: [bus] connect, none)")
     p.add_argument("--sim-start", nargs="+", type=float, metavar="X",
                    help="loopback driver only: start the simulated rig at X Y (X Y Z with "
                         "three plane axes; field units) instead of the middle of its travel")
@@ -44,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidConfig("--rig must be a plain name (no / * ? $ # or spaces)")
     cfg = load_config(args.config)
     settings = DaemonSettings.from_config(cfg, rig=args.rig, listen=args.listen,
+                                          connect=args.connect,
                                           log_dir=args.log_dir, zenoh_file=args.zenoh_config,
                                           fault_injection=args.allow_fault_injection)
     if args.sim_start is not None and not all(math.isfinite(v) for v in args.sim_start):

@@ -16,6 +16,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Follow shovel/RIG/state. On a terminal the screen is redrawn a few "
                     "times a second until Ctrl-C; otherwise (or with --count) one block is "
                     "printed per shown state.")
+    p.add_argument("--all", action="store_true",
+                   help="every rig alive (a fleet behind `shovel router`): one line each "
+                        "with mode, position, goal and faults; --rig is not used")
     p.add_argument("--count", type=int, metavar="N", help="show N states, then exit")
     p.add_argument("--once", action="store_true", help="show one state, then exit")
     p.add_argument("--rate", type=float, default=5.0, metavar="HZ",
@@ -69,6 +72,10 @@ def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import NoDaemon
     from shovel.daemon.jsonio import dumps
 
+    if args.all:
+        from shovel.daemon.cli.watch_all import run_all
+
+        return run_all(args)
     count = 1 if args.once else args.count
     if count is not None and count < 1:
         count = 1
