@@ -365,7 +365,7 @@ class DaemonBus:
         self.limits = limits   # without a Zenoh file; with one, the file's (after open())
         self.session_cap = SessionCap(max_sessions_per_user, on_session_refused) \
             if max_sessions_per_user > 0 else None
-        self.listen, self.connect, self.mode = list(listen), list(connect), mode
+        self.listen, self.connect, self.mode = list(listen or []), list(connect or []), mode
         self.kinds = tuple(kinds)
         self.queue_size = queue_size
         self.max_request_bytes = max_request_bytes
