@@ -1,5 +1,5 @@
-"""Run ``shovel run`` as a child process on a free loopback port (demo, bench, tests), and
-the parent-death watch of the daemon's children.
+"""Run ``shovel run`` (and ``shovel router``, :class:`RouterProcess`) as a child process on a
+free loopback port (demo, bench, tests), and the parent-death watch of the daemon's children.
 
 A child must not outlive the process that started it: a planner process left behind by a
 SIGKILLed daemon keeps planning for nobody, and a daemon left behind by a killed test or
