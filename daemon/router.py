@@ -14,10 +14,11 @@ access-control list saying which user may command which rig). Zenoh itself enfor
 file's ACL on every message the router forwards, per session, by the session's login.
 
 What this module adds to Zenoh's router: one line on stderr per session that opens or
-closes (who, from where), the cap per user of :class:`~shovel.daemon.bus.SessionCap`, and a
-clean stop on SIGTERM/SIGINT. Nothing here touches a rig's loop: a rig whose router goes
-away keeps running, safe, and reconnects when it returns (Zenoh retries the rig's
-``connect`` endpoints; ``tests/test_fleet.py``).
+closes (who, from where), the cap per user of :class:`~shovel.daemon.bus.SessionCap`, a
+clean stop on SIGTERM/SIGINT, and sd_notify for ``systemd/shovel-router.service``.
+Nothing here touches a rig's loop: a rig whose router goes away keeps running, safe, and
+reconnects when it returns (Zenoh retries the rig's ``connect`` endpoints;
+``tests/test_fleet.py``).
 """
 
 from __future__ import annotations
@@ -119,8 +120,14 @@ class Router:
             self.session = None
 
 
-def run_router(router: Router, ready: Callable[[], None] | None = None) -> int:
-    """Open ``router`` and serve until SIGTERM or SIGINT; the exit code (0)."""
+def run_router(router: Router, notifier=None) -> int:
+    """Open ``router`` and serve until SIGTERM or SIGINT; the exit code (0). systemd
+    (``notifier``, default ``$NOTIFY_SOCKET``'s) is told READY=1 once it listens, why it
+    could not (``STATUS=``, ``ERRNO=``), and STOPPING=1."""
+    from shovel.config.errors import ShovelError
+    from shovel.daemon.sdnotify import Notifier
+
+    notifier = notifier if notifier is not None else Notifier()
     stop = threading.Event()
     got: dict[str, str] = {}
 
@@ -130,7 +137,11 @@ def run_router(router: Router, ready: Callable[[], None] | None = None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        router.open()
+        try:
+            router.open()
+        except ShovelError as e:
+            notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
+            raise
         where = ", ".join(router.endpoints()) or "(no listener)"
         router.say(f"listening on {where}"
                    + (f", connected to {', '.join(router.connect)}" if router.connect else ""))
@@ -138,13 +149,14 @@ def run_router(router: Router, ready: Callable[[], None] | None = None) -> int:
         router.say(f"limits: {router.limits.line()}, "
                    + (f"{cap} per user" if cap else "no cap per user"))
         router.say(f"ready: zid {router.session.info.zid()}")
-        if ready is not None:
-            ready()
+        notifier.ready(f"routing on {where}")
         while not stop.wait(0.5):
             pass
         router.say(f"stopping on {got.get('signal', 'request')}")
+        notifier.stopping(f"stopping on {got.get('signal', 'request')}")
     finally:
         router.close()
+        notifier.close()
         for s, h in old.items():
             signal.signal(s, h)
     return 0

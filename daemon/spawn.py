@@ -212,8 +212,10 @@ class RouterProcess:
     stderr kept in a file; :meth:`start` again after :meth:`kill` is a router restart."""
 
     def __init__(self, folder: str | Path, endpoint: str | None = None,
-                 zenoh_config: str | Path | None = None, args: list[str] | None = None) -> None:
+                 zenoh_config: str | Path | None = None, args: list[str] | None = None,
+                 env: dict[str, str] | None = None) -> None:
         self.folder = Path(folder)
+        self.env = dict(env or {})
         self.endpoint = endpoint or free_endpoint()
         self.zenoh_config = zenoh_config
         self.args = list(args or [])
@@ -234,7 +236,8 @@ class RouterProcess:
         start = self.stderr_path.stat().st_size
         self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
                                      stdout=self._stderr, stderr=self._stderr,
-                                     env={**os.environ, PARENT_ENV: str(os.getpid())})
+                                     env={**os.environ, PARENT_ENV: str(os.getpid()),
+                                          **self.env})
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if "ready:" in self.stderr()[start:]:

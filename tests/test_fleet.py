@@ -9,13 +9,20 @@ rig killed (``watch --all`` drops it within a second).
 
 from __future__ import annotations
 
+import configparser
 import json
+import os
+import shutil
 import signal
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 from fleet_harness import WatchAll, field_file, shovel, start_all
 from rig_watch import Recorder
+from test_daemon_e2e import Datagrams
 
 from shovel.daemon.spawn import DaemonProcess, RouterProcess
 
@@ -165,3 +172,52 @@ def test_a_rig_killed_drops_from_watch_all_within_a_second(fleet):
     p = shovel("watch", "--all", "--once", "--connect", router.endpoint)
     assert p.returncode == 0, p.stderr
     assert [ln.split()[0] for ln in p.stdout.strip().splitlines()[1:]] == ["r1", "r2"]
+
+
+ROUTER_UNIT = Path(__file__).resolve().parent.parent / "systemd" / "shovel-router.service"
+
+
+def test_the_router_tells_systemd_ready_and_stopping_and_says_why_it_cannot_listen(tmp_path):
+    notify = Datagrams()
+    router = RouterProcess(tmp_path, env={"NOTIFY_SOCKET": "@" + notify.name})
+    try:
+        router.start()
+        # a second router on the same port: one line, exit 2, STATUS= and ERRNO=
+        p = subprocess.run([sys.executable, "-m", "shovel.daemon", "router", "--listen",
+                            router.endpoint], capture_output=True, text=True, timeout=60,
+                           env={**os.environ, "NOTIFY_SOCKET": "@" + notify.name})
+        assert p.returncode == 2, p
+        assert p.stderr.strip().splitlines() == [
+            f"shovel router: listen_failed: cannot listen on {router.endpoint}: Address "
+            f"already in use (errno 98; another process holds it (another `shovel run`?))"]
+        assert router.terminate() == 0
+        time.sleep(0.2)
+    finally:
+        router.kill()
+        notify.close()
+    ready = [line for _, line in notify.lines("READY")]
+    assert ready == ["READY=1"]
+    assert [line for _, line in notify.lines("ERRNO")] == ["ERRNO=98"]
+    assert notify.lines("STOPPING")
+    assert "stopping on SIGTERM" in router.stderr()
+
+
+def test_the_router_unit_runs_with_logins_and_the_acl():
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str
+    unit.read(ROUTER_UNIT)
+    assert unit["Service"]["ExecStart"].endswith(
+        "shovel router --zenoh-config /etc/shovel/router.json5")
+    assert unit["Unit"]["AssertPathExists"] == "/etc/shovel/router.json5"
+    assert unit["Service"]["Type"] == "notify"
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("no systemd-analyze to verify the unit with")
+    local = Path("/tmp") / f"shovel-router-test-{time.monotonic_ns()}.service"
+    local.write_text(ROUTER_UNIT.read_text().replace("/opt/shovel/.venv/bin/shovel",
+                                                     shutil.which("true") or "/bin/true"))
+    try:
+        out = subprocess.run(["systemd-analyze", "verify", str(local)], capture_output=True,
+                             text=True, timeout=60)
+    finally:
+        local.unlink()
+    assert out.returncode == 0 and not out.stderr.strip(), out.stderr
