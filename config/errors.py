@@ -50,7 +50,8 @@ The tree (codes in brackets)::
           ├── StartupFailed [startup_failed]
           ├── LogUnreadable [log_unreadable]
           ├── BusError [bus_error]
-          │    └── ListenFailed [listen_failed]
+          │    ├── ListenFailed [listen_failed]
+          │    └── NameTaken [name_taken]
           ├── NoDaemon [no_daemon]
           ├── Rejected [rejected, or the daemon's own code]
           └── WaitFailed [not_arrived, or why]
@@ -339,6 +340,13 @@ class ListenFailed(BusError):
     def __init__(self, message: str, errno: int | None = None) -> None:
         super().__init__(message)
         self.errno = errno
+
+
+class NameTaken(BusError):
+    """Another rig is alive under this rig's name where it connects (a fleet's router):
+    two rigs under one name would both take the goals and commands meant for one."""
+
+    code = "name_taken"
 
 
 class NoDaemon(DaemonError):

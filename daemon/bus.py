@@ -45,7 +45,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
-from shovel.config.errors import BusError, ListenFailed, NoDaemon
+from shovel.config.errors import BusError, ListenFailed, NameTaken, NoDaemon
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: the queryables of the daemon, one worker each
@@ -153,6 +153,15 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
         raise BusError(f"invalid Zenoh configuration{f' {file}' if file else ''}: {e}") \
             from None
     return cfg
+
+
+def _endpoints(cfg, which: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints of a Zenoh config (a list, or per mode)."""
+    eps = json.loads(cfg.get_json(f"{which}/endpoints"))
+    if isinstance(eps, dict):
+        mode = json.loads(cfg.get_json("mode")) or "peer"
+        eps = eps.get(mode, [])
+    return list(eps or [])
 
 
 _LISTEN_HINTS = {98: "another process holds it (another `shovel run`?)",
@@ -398,6 +407,7 @@ class DaemonBus:
                            f"{f' of {self.zenoh_file}' if self.zenoh_file else ''}) is "
                            f"below [limits] max_request_bytes + {MESSAGE_HEADROOM} = {need}: "
                            f"requests that size would be dropped unanswered")
+        self.name_checked = self.check_name()
         self._session = open_config(cfg, self.listen, self.connect, self.zenoh_file)
         s = self._session
         self._running = True
@@ -425,6 +435,39 @@ class DaemonBus:
         t = threading.Thread(target=self._publish_states, name="bus-state", daemon=True)
         t.start()
         self._threads.append(t)
+
+    def check_name(self, timeout: float = 1.0) -> bool:
+        """Before the rig's own session opens: is another rig alive under this name where
+        it connects (a fleet's router)? :class:`~shovel.config.errors.NameTaken` if so.
+        Asked by a short client session with the rig's own endpoints and credentials (a
+        peer behind a router does not see the other peers' tokens; a client does). False
+        if nothing could be asked (no connect endpoint, the router not up: the rig starts,
+        and Zenoh connects it when the router is there)."""
+        import zenoh
+
+        cfg = zenoh_config(None, self.connect, "client", self.zenoh_file, self.limits)
+        if not _endpoints(cfg, "connect"):
+            return False
+        cfg.insert_json5("mode", json.dumps("client"))
+        cfg.insert_json5("listen/endpoints", "[]")
+        cfg.insert_json5("connect/timeout_ms", "0")
+        try:
+            s = zenoh.open(cfg)
+        except Exception:
+            return False
+        try:
+            taken = any(r.ok is not None for r in
+                        s.liveliness().get(self.keys.alive, timeout=timeout))
+        finally:
+            try:
+                s.close()
+            except Exception:
+                pass
+        if taken:
+            where = ", ".join(_endpoints(cfg, "connect"))
+            raise NameTaken(f"another rig is alive as {self.keys.rig!r} at {where} "
+                            f"({self.keys.alive}): give this one another --rig name")
+        return True
 
     # -- publications (called from the loop) -------------------------------------------
     def publish_state(self, payload: bytes) -> bool:

@@ -24,7 +24,7 @@ from fleet_harness import WatchAll, field_file, shovel, start_all
 from rig_watch import Recorder
 from test_daemon_e2e import Datagrams
 
-from shovel.daemon.spawn import DaemonProcess, RouterProcess
+from shovel.daemon.spawn import DaemonProcess, RouterProcess, free_endpoint
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # real daemons and a router in subprocesses
 
@@ -64,6 +64,18 @@ def test_watch_all_lists_every_rig_alive(fleet):
     assert lines[0].split()[:2] == ["rig", "mode"]
     assert [ln.split()[0] for ln in lines[1:]] == list(RIGS)
     assert all(ln.split()[1] == "idle" for ln in lines[1:]), lines
+
+
+def test_a_second_rig_under_a_name_alive_is_refused(fleet, tmp_path):
+    router, rigs, _ = fleet
+    p = shovel("run", "--rig", "r2", "--connect", router.endpoint, "--listen",
+               free_endpoint(), "--log-dir", str(tmp_path))
+    assert p.returncode == 2, p
+    assert [ln for ln in p.stderr.splitlines() if "name_taken" in ln] == [
+        f"shovel run: name_taken: another rig is alive as 'r2' at {router.endpoint} "
+        f"(shovel/r2/alive): give this one another --rig name"], p.stderr
+    assert "Traceback" not in p.stderr
+    assert rigs["r2"].running()
 
 
 def test_goals_reach_each_rig_by_name_through_the_router(fleet):
