@@ -107,3 +107,31 @@ def test_router_cli_errors_exit_2(capsys):
     assert main(["router", "--zenoh-config", str(ZENOH_DIR / "router-tls.json5"),
                  "--max-sessions", "9"]) == 2
     assert "transport/unicast/max_sessions" in capsys.readouterr().err
+
+
+def test_run_connect_overrides_the_rig_files(cfg):
+    from dataclasses import replace
+
+    from shovel.daemon.daemon import DaemonSettings
+
+    assert DaemonSettings.from_config(cfg).connect == list(cfg.bus.connect)
+    fleet_cfg = replace(cfg, bus=replace(cfg.bus, connect=("tcp/10.0.0.2:7447",)))
+    assert DaemonSettings.from_config(fleet_cfg).connect == ["tcp/10.0.0.2:7447"]
+    s = DaemonSettings.from_config(fleet_cfg, connect=["tcp/127.0.0.1:9"])
+    assert s.connect == ["tcp/127.0.0.1:9"]
+    # a Zenoh file and no --listen: the file's endpoints (listen None), no crash in the bus
+    s = DaemonSettings.from_config(cfg, zenoh_file=str(ZENOH_DIR / "rig-fleet-tls.json5"))
+    assert s.listen is None
+
+
+def test_the_name_check_asks_only_where_the_rig_connects():
+    from shovel.daemon.bus import DaemonBus
+
+    def handler(kind, payload):
+        return {}
+
+    # no connect endpoint: nothing to ask, at once
+    assert DaemonBus("r1", handler, listen=None).check_name() is False
+    # a router that is not there: the rig starts unchecked (Zenoh connects it later)
+    free = "tcp/127.0.0.1:9"   # discard port: nothing listens on loopback
+    assert DaemonBus("r1", handler, listen=None, connect=[free]).check_name() is False
