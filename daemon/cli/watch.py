@@ -24,7 +24,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=5.0, metavar="HZ",
                    help="screen updates per second (default 5)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="give up if no state arrives for S seconds (default 5)")
+                   help="give up if no state arrives for S seconds (with --all: if no rig is "
+                        "alive; default 5)")
     add_client_options(p)
     p.set_defaults(func=run)
 
