@@ -1,8 +1,10 @@
 """Who may command which rig of a fleet: ``shovel router`` with the shipped
-``config/zenoh/router-tls.json5`` (TLS, logins, the ACL), the rigs "north" and "south"
-with ``rig-fleet-tls.json5`` (no listener: the router is their only way in), the users
-with ``client-tls.json5``. Only the files' ``/etc/shovel/`` paths, the port and the
-logins are filled in; certificates come from the shipped ``make-certs.sh``.
+``config/zenoh/router-tls.json5`` (TLS, logins, the ACL by user name) or
+``router-mtls.json5`` (client certificates, the ACL by CN), the rigs "north" and "south"
+with ``rig-fleet-tls.json5`` / ``rig-fleet-mtls.json5`` (no listener: the router is their
+only way in), the users with ``client-tls.json5`` / ``client-mtls.json5``. Only the files'
+``/etc/shovel/`` paths, the port and the logins (or certificates) are filled in;
+certificates come from the shipped ``make-certs.sh``.
 
 alice may command north only, bob south only, carol only watches.
 """
@@ -43,34 +45,38 @@ def filled(name: str, pki: Path, port: int, out: Path, user: str | None = None) 
         for shipped in ('user: "operator", password: "CHANGE-ME"',
                         'user: "rig-north", password: "CHANGE-ME"'):
             text = text.replace(shipped, f'user: "{user}", password: "{USERS[user]}"')
-        assert f'user: "{user}"' in text
+        for shipped in ("tls/operator.", "tls/rig-north."):   # client certificates
+            text = text.replace(shipped, f"tls/{user}.")
+        assert f'user: "{user}"' in text or f"tls/{user}.pem" in text
     p = out / f"{name}-{user or 'router'}.json5"
     p.write_text(text)
     return p
 
 
-@pytest.fixture(scope="module")
-def fleet(tmp_path_factory):
+@pytest.fixture(scope="module", params=["tls", "mtls"])
+def fleet(request, tmp_path_factory):
     if shutil.which("openssl") is None:
         pytest.skip("needs the openssl command")
-    d = tmp_path_factory.mktemp("fleet-acl")
+    kind = request.param
+    d = tmp_path_factory.mktemp(f"fleet-{kind}")
     subprocess.run(["sh", str(ZENOH_DIR / "make-certs.sh"), str(d / "tls"),
-                    "IP:127.0.0.1,DNS:localhost"], check=True, capture_output=True,
+                    "IP:127.0.0.1,DNS:localhost", *USERS], check=True, capture_output=True,
                    timeout=60, env={**os.environ, "SERVER": "router"})
     assert (d / "tls" / "router.pem").is_file()
     (d / "users.txt").write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
     port = int(free_endpoint().rsplit(":", 1)[1])
     endpoint = f"tls/127.0.0.1:{port}"
     router = RouterProcess(d / "router", endpoint=endpoint,
-                           zenoh_config=filled("router-tls", d, port, d)).start()
-    clients = {u: filled("client-tls", d, port, d, u) for u in ("alice", "bob", "carol")}
+                           zenoh_config=filled(f"router-{kind}", d, port, d)).start()
+    clients = {u: filled(f"client-{kind}", d, port, d, u) for u in ("alice", "bob", "carol")}
     rigs = {name: DaemonProcess(d / name, rig=name, endpoint=endpoint, listen=False,
-                                zenoh_config=filled("rig-fleet-tls", d, port, d, f"rig-{name}"),
+                                zenoh_config=filled(f"rig-fleet-{kind}", d, port, d,
+                                                    f"rig-{name}"),
                                 client_config=clients["carol"])
             for name in ("north", "south")}
     try:
         start_all(list(rigs.values()))
-        yield router, rigs, clients, d
+        yield router, rigs, clients, d, kind
     finally:
         for rig in rigs.values():
             rig.kill()
@@ -78,18 +84,18 @@ def fleet(tmp_path_factory):
 
 
 def as_user(fleet, user: str, *args: str) -> list[str]:
-    router, _, clients, _ = fleet
+    router, _, clients, _, _ = fleet
     return [*args, "--connect", router.endpoint, "--zenoh-config", str(clients[user])]
 
 
 def mode_of(fleet, rig: str) -> str:
-    router, rigs, clients, _ = fleet
+    router, rigs, clients, _, _ = fleet
     with BusClient(rig, [router.endpoint], str(clients["carol"])) as c:
         return Recorder(c).last(10.0)["mode"]
 
 
 def test_everyone_logged_in_watches_every_rig(fleet):
-    router, rigs, clients, _ = fleet
+    router, rigs, clients, _, _ = fleet
     watch = WatchAll(router.endpoint, "--zenoh-config", str(clients["carol"]))
     try:
         _, table = watch.wait(lambda t: set(t) == {"north", "south"} and all(
@@ -100,7 +106,7 @@ def test_everyone_logged_in_watches_every_rig(fleet):
 
 
 def test_an_operator_commands_only_the_rig_the_acl_gives_them(fleet):
-    _, _, _, d = fleet
+    _, _, _, d, _ = fleet
     # alice's stop reaches north, and north stops
     p = shovel(*as_user(fleet, "alice", "cmd", "stop", "--json", "--rig", "north"))
     assert p.returncode == 0 and json.loads(p.stdout)["accepted"], p.stderr
@@ -128,12 +134,12 @@ def test_an_operator_commands_only_the_rig_the_acl_gives_them(fleet):
 
 
 def test_a_rig_cannot_pose_as_another(fleet):
-    """south's login may publish and answer on shovel/south/** only: a session logged in
-    as rig-south publishing north's state or answering north's stop is dropped."""
+    """south's login (or certificate) may publish and answer on south's keys only: a
+    session as rig-south publishing north's state or answering north's stop is dropped."""
     import zenoh
 
-    router, _, clients, d = fleet
-    cfg = zenoh.Config.from_file(str(filled("client-tls", d, int(router.endpoint.rsplit(
+    router, _, clients, d, kind = fleet
+    cfg = zenoh.Config.from_file(str(filled(f"client-{kind}", d, int(router.endpoint.rsplit(
         ":", 1)[1]), d, "rig-south")))
     forged = zenoh.open(cfg)
     try:
