@@ -73,8 +73,9 @@ def test_faults_and_a_stale_state_show():
     json.dumps(j)
 
 
-def test_shipped_fleet_files_lock_down():
-    r = zenoh.Config.from_file(str(ZENOH_DIR / "router-tls.json5"))
+@pytest.mark.parametrize("kind", ["tls", "mtls"])
+def test_shipped_fleet_files_lock_down(kind):
+    r = zenoh.Config.from_file(str(ZENOH_DIR / f"router-{kind}.json5"))
     assert json.loads(r.get_json("mode")) == "router"
     assert json.loads(r.get_json("access_control/enabled")) is True
     assert json.loads(r.get_json("access_control/default_permission")) == "deny"
@@ -85,7 +86,13 @@ def test_shipped_fleet_files_lock_down():
     rules = {x["id"]: x for x in json.loads(r.get_json("access_control/rules"))}
     # nobody may reach a rig's fault injection through the router
     assert not any("sim" in k for x in rules.values() for k in x["key_exprs"])
-    rig = zenoh.Config.from_file(str(ZENOH_DIR / "rig-fleet-tls.json5"))
+    subjects = {x["id"]: x for x in json.loads(r.get_json("access_control/subjects"))}
+    who = "usernames" if kind == "tls" else "cert_common_names"
+    assert subjects["north operators"][who] == ["alice"]
+    assert subjects["rig north"][who] == ["rig-north"]
+    if kind == "mtls":
+        assert json.loads(r.get_json("transport/link/tls/enable_mtls")) is True
+    rig = zenoh.Config.from_file(str(ZENOH_DIR / f"rig-fleet-{kind}.json5"))
     assert json.loads(rig.get_json("mode")) == "peer"
     assert json.loads(rig.get_json("listen/endpoints")) == []   # the router is the way in
     assert json.loads(rig.get_json("transport/link/protocols")) == ["tls"]
