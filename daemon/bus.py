@@ -50,6 +50,10 @@ from shovel.config.errors import BusError, ListenFailed, NameTaken, NoDaemon
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: the queryables of the daemon, one worker each
 REQUEST_KINDS = ("goal", "field", "cmd", "sim")
+#: how long a rig waits for a token under its own name to go before it refuses to start
+#: (:meth:`DaemonBus.check_name`): past Zenoh's link lease (``transport/link/tx/lease``,
+#: 10 s), after which a session cut off without closing is gone
+NAME_WAIT = 11.0
 #: largest request payload decoded (a hostile request is refused before parsing); the
 #: default of ``[limits] max_request_bytes``
 MAX_REQUEST_BYTES = 256 * 1024
@@ -436,13 +440,17 @@ class DaemonBus:
         t.start()
         self._threads.append(t)
 
-    def check_name(self, timeout: float = 1.0) -> bool:
+    def check_name(self, timeout: float = 1.0, wait: float | None = None) -> bool:
         """Before the rig's own session opens: is another rig alive under this name where
-        it connects (a fleet's router)? :class:`~shovel.config.errors.NameTaken` if so.
-        Asked by a short client session with the rig's own endpoints and credentials (a
-        peer behind a router does not see the other peers' tokens; a client does). False
-        if nothing could be asked (no connect endpoint, the router not up: the rig starts,
-        and Zenoh connects it when the router is there)."""
+        it connects (a fleet's router)? :class:`~shovel.config.errors.NameTaken` if it
+        still is after ``wait`` seconds (default :data:`NAME_WAIT`: longer than Zenoh's
+        link lease, so that this rig's own previous session, cut off without closing, has
+        timed out by then). Asked by a short client session with the rig's own endpoints
+        and credentials (a peer behind a router does not see the other peers' tokens; a
+        client does). False if nothing could be asked (no connect endpoint, the router not
+        up: the rig starts, and Zenoh connects it when the router is there)."""
+        import time
+
         import zenoh
 
         cfg = zenoh_config(None, self.connect, "client", self.zenoh_file, self.limits)
@@ -455,19 +463,27 @@ class DaemonBus:
             s = zenoh.open(cfg)
         except Exception:
             return False
+        deadline = time.monotonic() + (NAME_WAIT if wait is None else wait)
         try:
-            taken = any(r.ok is not None for r in
-                        s.liveliness().get(self.keys.alive, timeout=timeout))
+            while True:
+                try:
+                    taken = any(r.ok is not None for r in
+                                s.liveliness().get(self.keys.alive, timeout=timeout))
+                except Exception:
+                    return False
+                if not taken:
+                    return True
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.5)
         finally:
             try:
                 s.close()
             except Exception:
                 pass
-        if taken:
-            where = ", ".join(_endpoints(cfg, "connect"))
-            raise NameTaken(f"another rig is alive as {self.keys.rig!r} at {where} "
-                            f"({self.keys.alive}): give this one another --rig name")
-        return True
+        where = ", ".join(_endpoints(cfg, "connect"))
+        raise NameTaken(f"another rig is alive as {self.keys.rig!r} at {where} "
+                        f"({self.keys.alive}): give this one another --rig name")
 
     # -- publications (called from the loop) -------------------------------------------
     def publish_state(self, payload: bytes) -> bool:
