@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -233,3 +234,29 @@ def test_the_router_unit_runs_with_logins_and_the_acl():
     finally:
         local.unlink()
     assert out.returncode == 0 and not out.stderr.strip(), out.stderr
+
+
+def test_the_name_check_waits_for_a_stale_token_to_go():
+    """A token under the rig's name that goes within the wait (the rig's own previous
+    session timing out) lets it start; one that stays refuses it (in-process Zenoh)."""
+    from shovel.config.errors import NameTaken
+    from shovel.daemon.bus import DaemonBus, open_session
+    from shovel.daemon.router import Router
+
+    router = Router([free_endpoint()], max_sessions_per_user=0, say=lambda m: None)
+    router.open()
+    old = open_session(None, router.listen, "client")
+    try:
+        token = old.liveliness().declare_token("shovel/r9/alive")
+        bus = DaemonBus("r9", lambda k, p: {}, listen=None, connect=router.listen)
+        with pytest.raises(NameTaken, match="another rig is alive as 'r9'"):
+            bus.check_name(wait=1.0)
+        timer = threading.Timer(1.0, token.undeclare)
+        timer.start()
+        t0 = time.monotonic()
+        assert bus.check_name(wait=10.0) is True
+        assert 0.9 < time.monotonic() - t0 < 5.0
+        timer.join()
+    finally:
+        old.close()
+        router.close()
