@@ -411,7 +411,7 @@ class DaemonBus:
                            f"{f' of {self.zenoh_file}' if self.zenoh_file else ''}) is "
                            f"below [limits] max_request_bytes + {MESSAGE_HEADROOM} = {need}: "
                            f"requests that size would be dropped unanswered")
-        self.name_checked = self.check_name()
+        self.check_name()   # NameTaken if another rig is alive under this name
         self._session = open_config(cfg, self.listen, self.connect, self.zenoh_file)
         s = self._session
         self._running = True
