@@ -403,7 +403,7 @@ class Daemon:
         around the margin alone, as before."""
         from dataclasses import replace
 
-        from shovel.config.errors import GoalInObstacle, NoPath, StartInObstacle
+        from shovel.config.errors import PlannerFailed, PlanningError, PlanningTimeout
         from shovel.planning.control.controller import room_for_control
 
         margin = self.s.daemon.margin
@@ -414,7 +414,9 @@ class Daemon:
                 planned = self.planner.plan(field=room_for_control(grown, clearance),
                                             margin=0.0, **kw)
                 return replace(planned, field=grown)
-            except (StartInObstacle, GoalInObstacle, NoPath):
+            except (PlanningTimeout, PlannerFailed):
+                raise
+            except PlanningError:       # no route with the room: the margin's, below
                 pass
         return self.planner.plan(field=field, margin=margin, **kw)
 
