@@ -135,6 +135,11 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
     """
     import zenoh
 
+    for what, endpoints in (("listen", listen), ("connect", connect)):
+        for ep in endpoints or ():
+            if not isinstance(ep, str) or not _ENDPOINT.fullmatch(ep):
+                raise BusError(f"{what} endpoint {ep!r} is not PROTOCOL/ADDRESS "
+                               f"(e.g. tcp/127.0.0.1:7447)")
     try:
         if file is not None:
             cfg = zenoh.Config.from_file(str(file))
@@ -150,9 +155,23 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
         if file is None or connect:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     except Exception as e:  # zenoh raises ZError for a malformed file, endpoint or mode
-        raise BusError(f"invalid Zenoh configuration{f' {file}' if file else ''}: {e}") \
-            from None
+        raise BusError(f"invalid Zenoh configuration{f' {file}' if file else ''}: "
+                       f"{_zenoh_reason(e)}") from None
     return cfg
+
+
+#: a Zenoh endpoint's shape, ``PROTOCOL/ADDRESS[?metadata][#config]`` (its own check
+#: follows; this one is for a one-line message naming the endpoint)
+_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
+
+
+def _zenoh_reason(e: Exception) -> str:
+    """Zenoh's error text without its Rust source locations and debug wrapping."""
+    text = str(e)
+    m = re.search(r'msg: "(.*?)"', text)
+    if m:
+        text = m.group(1)
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text).strip()
 
 
 _LISTEN_HINTS = {98: "another process holds it (another `shovel run`?)",
@@ -195,7 +214,7 @@ def open_config(cfg, listen: Sequence[str] | None = (), connect: Sequence[str] |
         if failed is not None:
             raise failed from None
         where = ", ".join(list(listen or []) + list(connect or [])) or (file or "no endpoint")
-        raise BusError(f"cannot open a Zenoh session on {where}: {e}") from None
+        raise BusError(f"cannot open a Zenoh session on {where}: {_zenoh_reason(e)}") from None
 
 
 # -- sessions per user ---------------------------------------------------------------------

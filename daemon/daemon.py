@@ -92,6 +92,25 @@ def _say(msg: str) -> None:
     print(f"shovel run: {msg}", file=sys.stderr, flush=True)
 
 
+class _StartupLines:
+    """The start-up lines, held back until the start has succeeded: a failed start says one
+    line (its error, docs/reference.md § Exit codes), not the steps that came before."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] | None = []
+
+    def say(self, msg: str) -> None:
+        if self.lines is None:
+            _say(msg)
+        else:
+            self.lines.append(msg)
+
+    def release(self) -> None:
+        lines, self.lines = self.lines or [], None
+        for msg in lines:
+            _say(msg)
+
+
 class Daemon:
     """One run of the daemon; :meth:`run` returns the exit code."""
 
@@ -113,6 +132,7 @@ class Daemon:
         self._goal_ids = itertools.count(1)
         self._travel = plane_travel(cfg)
         self._field_dirs = self._fields_dirs()
+        self._startup = _StartupLines()
 
     def _fields_dirs(self) -> list[Path]:
         from shovel.config import FIELDS_DIR
@@ -149,7 +169,7 @@ class Daemon:
             self.driver = make_driver(self.cfg, self.driver_kind, **options)
         step_cfg = rig_for_driver(self.cfg, self.driver)
         if step_cfg.step != self.cfg.step:
-            _say(f"the {self.driver.kind} driver runs the loop at {step_cfg.step:g} s "
+            self._startup.say(f"the {self.driver.kind} driver runs the loop at {step_cfg.step:g} s "
                  f"([rig] step {self.cfg.step:g} s)")
             self.cfg = step_cfg
         if self.controller is None:
@@ -198,6 +218,8 @@ class Daemon:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         failed = False
+        started = False   # the loop ran: its log is the run's record, kept whatever follows
+        say = self._startup.say
         try:
             # the helper threads (MCAP writer, Zenoh's runtime, request workers) inherit
             # this: real-time below the loop, off the loop's CPU, so that a normal process
@@ -212,7 +234,7 @@ class Daemon:
             except OSError as e:
                 raise StartupFailed(f"cannot write the log in {self.s.log_dir}: "
                                     f"{e.strerror}") from None
-            _say(f"logging to {path}")
+            say(f"logging to {path}")
             try:  # the bus before the planner: a port taken ends the start-up at once
                 self.bus.open()
             except ShovelError as e:  # one line on stderr, exit 2; systemd is told why
@@ -222,17 +244,17 @@ class Daemon:
             self.planner.start()  # (no goal reaches it before the loop runs)
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
-            _say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
+            say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
                  + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
             cap = self.s.bus.max_sessions_per_user
-            _say(f"bus limits: {self.bus.limits.line()}, "
+            say(f"bus limits: {self.bus.limits.line()}, "
                  + (f"{cap} per user" if cap else "no cap per user")
                  + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
             rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
             rt.merge_helpers(helpers)
-            _say(rt.line())
+            say(rt.line())
             self.logger.log("/log", {"event": "started", "realtime": rt.line(),
                                      "rig": self.s.rig, "listen": self.s.listen,
                                      "field": self.field.to_json(),
@@ -243,6 +265,8 @@ class Daemon:
                 loop.start()
             except ShovelError as e:
                 raise StartupFailed(f"driver: {e.code}: {e.message}") from None
+            started = True
+            self._startup.release()
             for w in self.driver.health().detail.get("warnings") or []:
                 _say(f"WARNING: {w}")
             if not self.driver.homed:
@@ -258,7 +282,9 @@ class Daemon:
             self._shutdown()
             for s, h in old.items():
                 signal.signal(s, h)
-            if self.logger is not None and self.logger.paths:
+            if self.logger is not None and not started:
+                self.logger.discard()   # a failed start leaves no log with no cycle in it
+            elif self.logger is not None and self.logger.paths:
                 _say("log: " + ", ".join(str(p) for p in self.logger.paths))
 
     def _quiet_gc(self) -> None:

@@ -155,23 +155,24 @@ def _planner_main(conn, nice: int, parent: int | None = None) -> None:
         pass
     from shovel.planning.coarse.planner import plan  # import once, up front
 
-    conn.send(("ready", None))
-    while True:
-        try:
+    try:
+        conn.send(("ready", None))
+        while True:
             job = conn.recv()
-        except (EOFError, OSError):
-            return
-        if job is None:
-            return
-        kwargs = job
-        try:
-            result = plan(**kwargs)
-            conn.send(("ok", result))
-        except ShovelError as e:
-            conn.send(("error", (type(e).__name__, e.code, e.message)))
-        except Exception as e:  # a planner bug: a reason for the reply, not a dead daemon
-            conn.send(("error", ("PlannerFailed", "planner_failed",
-                                 f"planner failed: {type(e).__name__}: {e}")))
+            if job is None:
+                return
+            try:
+                reply = ("ok", plan(**job))
+            except ShovelError as e:
+                reply = ("error", (type(e).__name__, e.code, e.message))
+            except Exception as e:  # a planner bug: a reason for the reply, not a dead daemon
+                reply = ("error", ("PlannerFailed", "planner_failed",
+                                   f"planner failed: {type(e).__name__}: {e}"))
+            conn.send(reply)
+    except (EOFError, OSError):
+        # the daemon closed its end (a failed start, a stop): nobody to answer, nothing to
+        # say — the daemon reports its own error in one line (docs/reference.md)
+        return
 
 
 class PlannerProcess:

@@ -444,6 +444,16 @@ class McapLogger:
         elif self._thread is None and self._writer is not None:  # never started
             self._finish_file()
 
+    def discard(self) -> None:
+        """Close and delete the files written so far (a start that failed before the loop
+        ran: they hold the header and the start-up records only)."""
+        self.close()
+        for path in self.paths:
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:
+                pass
+
     def __enter__(self) -> McapLogger:
         self.start()
         return self
