@@ -197,7 +197,8 @@ def plot_log(contents: LogContents, out: str | Path, title: str = "") -> Path:
     ax_s.set_title("solve and cycle times")
     ax_s.legend(fontsize=8)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.suffix:   # matplotlib's own default, named as written
+        out = out.with_name(out.name + ".png")
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out

@@ -86,7 +86,7 @@ def test_human_summary_and_error_line(capsys):
 
 
 def test_plot_writes_a_png(capsys, tmp_path):
-    out = tmp_path / "sub" / "route.png"
+    out = tmp_path / "route.png"
     code, js = run_json(capsys, "narrow-passage", "--plot", str(out))
     assert code == 0 and js["plot"] == str(out)
     data = out.read_bytes()
@@ -101,6 +101,20 @@ def test_plot_writes_a_png(capsys, tmp_path):
     blocker.write_text("")
     code, js = run_json(capsys, "one-block", "--plot", str(blocker / "x.png"))
     assert code == 2 and js["error"] == "output_error"
+
+
+def test_plot_names_the_file_it_writes_and_makes_no_folder(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, js = run_json(capsys, "narrow-passage", "--plot", "noext")
+    assert code == 0 and js["plot"] == "noext.png"
+    assert (tmp_path / "noext.png").read_bytes()[:4] == b"\x89PNG"
+    assert not (tmp_path / "noext").exists()
+    # a missing folder is refused before the work, not made behind the user's back
+    code, js = run_json(capsys, "narrow-passage", "--plot", "sub/route.png")
+    assert code == 2 and js["error"] == "output_error" and "mkdir -p sub" in js["message"]
+    assert not (tmp_path / "sub").exists()
+    code, js = run_json(capsys, "narrow-passage", "--plot", "route.bogus")
+    assert code == 2 and js["error"] == "output_error" and "'.bogus'" in js["message"]
 
 
 def test_entry_point_never_prints_a_traceback(tmp_path):

@@ -83,12 +83,20 @@ class _Bar:
 
 def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import IdentRefused
+    from shovel.config.output import output_file, picture_file
     from shovel.config.rig import load_config
     from shovel.config.settings import ident_settings, with_overrides
     from shovel.daemon.jsonio import dumps
     from shovel.ident.pipeline import identify, write_model_file
     from shovel.ident.record import Record
 
+    # outputs checked before the experiment: output_error at once, with the real names
+    if args.out:
+        args.out = str(output_file(args.out, "--out", (".toml",), ".toml"))
+    if args.plot:
+        args.plot = str(picture_file(args.plot))
+    if args.record:
+        args.record = str(output_file(args.record, "--record", (".npz",), ".npz"))
     cfg = load_config(args.config)
     analysis = {"order": args.order, "zeros": args.zeros, "resolution": args.resolution,
                 "band": tuple(args.band) if args.band else None,

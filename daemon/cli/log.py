@@ -46,11 +46,13 @@ def run_summary(args: argparse.Namespace) -> int:
 def run_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from shovel.config.output import picture_file
     from shovel.daemon.jsonio import dumps
     from shovel.daemon.logger import read_log
     from shovel.daemon.logview import plot_log
 
-    out = plot_log(read_log(args.file), args.out, title=Path(args.file).name)
+    out = picture_file(args.out, "OUT.png")  # before reading: output_error at once
+    out = plot_log(read_log(args.file), out, title=Path(args.file).name)
     print(dumps({"ok": True, "plot": str(out)}) if args.json else f"wrote {out}")
     return 0
 

@@ -58,6 +58,10 @@ def run(args: argparse.Namespace) -> int:
     from shovel.planning.coarse.space import space_of
     from shovel.planning.coarse.turning import sample_route
 
+    if args.plot:  # checked before the work: output_error at once, with the real name
+        from shovel.config.output import picture_file
+
+        args.plot = str(picture_file(args.plot))
     field = load_field(args.field)
     space = space_of(field.dim)
     limits = _turning_args(args, space)

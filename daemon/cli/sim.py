@@ -50,6 +50,10 @@ def run(args: argparse.Namespace) -> int:
     from shovel.planning.control.mpc import parse_weights
     from shovel.planning.study.sim import SimOptions, plot, simulate
 
+    if args.plot:  # checked before the work: output_error at once, with the real name
+        from shovel.config.output import picture_file
+
+        args.plot = str(picture_file(args.plot))
     fld = load_field(args.field)
     if args.config is None:  # the rig of the field's dimension (3D: docs/field3d.md)
         from shovel.planning.coarse.space import space_of

@@ -54,11 +54,12 @@ def add_parser(subparsers) -> None:
                     "CSV, a markdown table and the figures per study.")
     p.add_argument("name", metavar="NAME", help="|".join(STUDY_NAMES))
     p.add_argument("--out", type=Path, default=Path("out/study"), metavar="DIR",
-                   help="output folder (default: out/study)")
+                   help="output folder, created if missing (default: out/study)")
     p.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
                    help="worker processes (default: the number of cores)")
     p.add_argument("--quick", action="store_true",
-                   help="a reduced grid of each study (a few points per axis)")
+                   help="a reduced grid of each study (a few points per axis): minutes "
+                        "instead of the full grid's tens of minutes (docs/results.md)")
     p.add_argument("--cutoff", type=_positive_float, default=None, metavar="K",
                    help="cut a run off after K times the route's time at full speed, "
                         "plus 1 s, simulated (default: 4)")
@@ -81,7 +82,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--replot", action="store_true",
                    help="run nothing: redraw the figures and tables from the CSVs in --out")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar on stderr (default: when stderr is a terminal)")
+                   help="progress on stderr: a bar on a terminal, else a line every "
+                        "15 s (default); --no-progress: none")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=run)
 
@@ -105,6 +107,28 @@ class _ProgressBar:
         self.stream.flush()
 
 
+class _ProgressLines:
+    """Off a terminal (a log, a pipe): ``shovel study: 12/420 runs, 0:42 elapsed, ~2:10
+    left`` every ``every`` seconds and at the end, one line each."""
+
+    def __init__(self, stream, every: float = 15.0) -> None:
+        self.stream = stream
+        self.every = every
+        self.t0 = time.monotonic()
+        self.last = self.t0
+
+    def __call__(self, done: int, total: int, row: dict) -> None:
+        now = time.monotonic()
+        if done < total and now - self.last < self.every:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        left = elapsed / done * (total - done) if done else 0.0
+        self.stream.write(f"shovel study: {done}/{total} runs, {_clock(elapsed)} elapsed, "
+                          f"~{_clock(left)} left\n")
+        self.stream.flush()
+
+
 def _clock(s: float) -> str:
     m, s = divmod(int(round(s)), 60)
     return f"{m}:{s:02d}"
@@ -114,6 +138,12 @@ def run(args: argparse.Namespace) -> int:
     from shovel.planning.study import study
 
     names = study.study_names(args.name)  # UnknownStudy before any work
+    if not args.replot:  # the output folder before any work: output_error at once
+        from shovel.config.output import output_folder
+
+        _, created = output_folder(args.out, "--out")
+        print(f"shovel study: writing into {args.out}/" + (" (created)" if created else ""),
+              file=sys.stderr)
     if args.replot:
         outputs = study.replot_studies(args.name, args.out)
         return _report(args, names, outputs, wall=0.0, jobs=0)
@@ -126,13 +156,18 @@ def run(args: argparse.Namespace) -> int:
         if any(offset):
             print(f"shovel study: the {name} field ({env.fields[name]}) lies outside the "
                   f"rig's travel; moved by {offset} into it", file=sys.stderr)
-    show = args.progress if args.progress is not None else sys.stderr.isatty()
+    if args.progress is False:
+        progress = None
+    elif args.progress or sys.stderr.isatty():
+        progress = _ProgressBar(sys.stderr)
+    else:
+        progress = _ProgressLines(sys.stderr)
     t0 = time.perf_counter()
     outputs = study.run_studies(
         args.name, args.out, env, jobs=args.jobs, quick=args.quick,
         cutoff=args.cutoff or study.CUTOFF, cost=args.cost, margin=args.margin,
         plots=not args.no_plots,
-        on_result=_ProgressBar(sys.stderr) if show else None)
+        on_result=progress)
     return _report(args, names, outputs, wall=time.perf_counter() - t0,
                    jobs=args.jobs or study.default_jobs())
 

@@ -30,9 +30,12 @@ def pyplot() -> Any:
 
 
 def save(fig: Any, out: str | Path, dpi: float | None = None) -> Path:
-    """Write ``fig`` to ``out`` (PNG; its folder made if missing) and close it."""
+    """Write ``fig`` to ``out`` (PNG unless its ending says otherwise, as matplotlib
+    does: the returned path is the file written) and close it. The folder must exist
+    (the command line checks it first, :func:`shovel.config.output.picture_file`)."""
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.suffix:
+        out = out.with_name(out.name + ".png")
     if dpi is None:
         fig.savefig(out)
     else:
