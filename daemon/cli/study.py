@@ -138,12 +138,6 @@ def run(args: argparse.Namespace) -> int:
     from shovel.planning.study import study
 
     names = study.study_names(args.name)  # UnknownStudy before any work
-    if not args.replot:  # the output folder before any work: output_error at once
-        from shovel.config.output import output_folder
-
-        _, created = output_folder(args.out, "--out")
-        print(f"shovel study: writing into {args.out}/" + (" (created)" if created else ""),
-              file=sys.stderr)
     if args.replot:
         outputs = study.replot_studies(args.name, args.out)
         return _report(args, names, outputs, wall=0.0, jobs=0)
@@ -156,6 +150,12 @@ def run(args: argparse.Namespace) -> int:
         if any(offset):
             print(f"shovel study: the {name} field ({env.fields[name]}) lies outside the "
                   f"rig's travel; moved by {offset} into it", file=sys.stderr)
+    # the output folder before any run (after the inputs: a bad field makes no folder)
+    from shovel.config.output import output_folder
+
+    _, created = output_folder(args.out, "--out")
+    print(f"shovel study: writing into {args.out}/" + (" (created)" if created else ""),
+          file=sys.stderr)
     if args.progress is False:
         progress = None
     elif args.progress or sys.stderr.isatty():
