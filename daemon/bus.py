@@ -42,6 +42,7 @@ import queue
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
@@ -583,14 +584,31 @@ class BusClient:
 
         payload = request if isinstance(request, bytes) else dumps(request).encode()
         key = getattr(self.keys, kind)
+        t0 = time.monotonic()
         for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 try:
                     return json.loads(reply.ok.payload.to_bytes())
                 except ValueError:
                     return {"accepted": False, "reason": "undecodable reply"}
-        raise NoDaemon(f"no daemon answered on {key} at {', '.join(self.connect)} within "
-                       f"{timeout:g} s (is `shovel run` running with this --rig and endpoint?)")
+        where = ", ".join(self.connect) or "the configured endpoints"
+        if time.monotonic() - t0 < 0.9 * timeout:  # no queryable at all: a wrong --rig
+            rigs = self.rigs()
+            there = (f"the rig(s) there: {', '.join(rigs)}" if rigs else
+                     "no rig announces itself there")
+            raise NoDaemon(f"nothing serves {key} at {where}: no rig named "
+                           f"{self.keys.rig!r} ({there}; choose one with --rig)")
+        raise NoDaemon(f"no daemon answered on {key} at {where} within {timeout:g} s (is "
+                       f"`shovel run` running with this --rig and endpoint?)")
+
+    def rigs(self, timeout: float = 1.0) -> list[str]:
+        """The names of the rigs whose liveliness token (``shovel/R/alive``) is visible."""
+        try:
+            replies = self.session.liveliness().get("shovel/*/alive", timeout=timeout)
+            keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        except Exception:  # a hint for a message only
+            return []
+        return sorted({k.split("/")[1] for k in keys if k.count("/") == 2})
 
     def alive(self, timeout: float = 2.0) -> bool:
         replies = self.session.liveliness().get(self.keys.alive, timeout=timeout)

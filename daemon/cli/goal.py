@@ -12,18 +12,25 @@ from shovel.daemon.cli.clientargs import add_client_options, client
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "goal", help="send the bucket to X Y (field units) through the obstacle field",
-        description="Send a goal. The daemon validates it (bounds, obstacles, a route with "
-                    "the turning limits) and replies why not if it refuses. With --wait, "
-                    "follow the state until the goal is reached (exit 0), or a fault, a "
-                    "stop or the timeout (exit 2).")
-    p.add_argument("x", type=float)
-    p.add_argument("y", type=float)
+        "goal", help="send the bucket to X Y (field units: shoulder deg, z height mm)",
+        description="Send a goal to a running `shovel run` (start it in another terminal "
+                    "first). X and Y are in the field's units, the axes of the rig's plane: "
+                    "on the default rig X is the shoulder angle in degrees and Y the z "
+                    "height in mm above the work origin (docs/reference.md). The daemon "
+                    "validates the goal (bounds, obstacles, a route with the turning limits) "
+                    "and replies why not if it refuses. With --wait, follow the state until "
+                    "the goal is reached (exit 0), or a fault, a stop or the timeout (exit "
+                    "2; after a timeout the rig keeps going: `shovel cmd hold` stops it).")
+    p.add_argument("x", type=float, help="first plane axis (default rig: shoulder, deg)")
+    p.add_argument("y", type=float, help="second plane axis (default rig: z height, mm)")
     p.add_argument("z", type=float, nargs="?",
                    help="third coordinate, for a rig planning in 3D (config/rig3d.toml)")
     p.add_argument("--field", metavar="F",
                    help="a field JSON file (sent inline) or the name of one in config/fields/")
-    p.add_argument("--radius", type=float, metavar="R", help="turning radius (default: config)")
+    p.add_argument("--radius", type=float, metavar="R",
+                   help="turning radius in field units (default: [daemon] radius); the "
+                        "plane mixes deg and mm, so R is both 1 deg across and 1 mm up "
+                        "(docs/reference.md § Units)")
     p.add_argument("--wait", action="store_true", help="follow the goal until it arrives")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S",
                    help="with --wait: give up after S seconds (default 120)")
@@ -87,12 +94,17 @@ def _fmt(p) -> str:
 def run(args: argparse.Namespace) -> int:
     import math
 
-    from shovel.config.errors import InvalidConfig, NoDaemon, Rejected, WaitFailed
+    from shovel.config.errors import InvalidGoal, NoDaemon, Rejected, WaitFailed
     from shovel.daemon.jsonio import dumps
 
     target = [args.x, args.y] + ([] if args.z is None else [args.z])
     if not all(math.isfinite(v) for v in target):
-        raise InvalidConfig("X and Y (and Z) must be finite numbers")
+        raise InvalidGoal("X and Y (and Z) must be finite numbers")
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise InvalidGoal(f"--timeout must be a finite number of seconds > 0, got "
+                          f"{args.timeout:g}")
+    if args.radius is not None and not (math.isfinite(args.radius) and args.radius >= 0):
+        raise InvalidGoal(f"--radius must be a finite number >= 0, got {args.radius:g}")
     request: dict = {"target": target}
     if args.field is not None:
         request["field"] = _field_arg(args.field)
@@ -118,7 +130,10 @@ def run(args: argparse.Namespace) -> int:
         while not watch.done.wait(0.5):
             now = time.monotonic()
             if now > deadline:
-                raise WaitFailed(f"goal {watch.goal_id} not reached within {args.timeout:g} s")
+                where = f" at {_fmt(watch.last.get('plane', []))}" if watch.last else ""
+                raise WaitFailed(f"goal {watch.goal_id} not reached within {args.timeout:g} s"
+                                 f"{where}: gave up waiting, the rig keeps moving toward it "
+                                 f"(`shovel cmd hold` or `stop` to stop it)")
             if now - watch.last_seen > 5.0:
                 raise NoDaemon(f"the state stream stopped for {now - watch.last_seen:.0f} s "
                                f"(daemon gone?)")

@@ -12,14 +12,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "by a crash: it is read up to its last whole chunk).")
     ls = p.add_subparsers(dest="log_command", metavar="ACTION")
     ls.required = True
-    s = ls.add_parser("summary", help="duration, cycles, overruns, goals, faults, timing")
-    s.add_argument("file", metavar="FILE.mcap")
+    s = ls.add_parser("summary", help="duration, cycles, overruns, goals, faults, timing",
+                      description="Summarize one or more logs (a folder: its newest log). "
+                                  "With --json, one file gives its summary object, several "
+                                  "a list of them, in the order given.")
+    s.add_argument("files", metavar="FILE.mcap", nargs="+",
+                   help="log files (out/logs/*.mcap), or a folder for its newest")
     s.add_argument("--json", action="store_true", help="print JSON")
     s.set_defaults(func=run_summary)
     q = ls.add_parser("plot", help="trajectory over the field; positions, references, inputs "
                                    "and solve times over time")
-    q.add_argument("file", metavar="FILE.mcap")
-    q.add_argument("out", metavar="OUT.png")
+    q.add_argument("file", metavar="FILE.mcap", help="a log, or a folder for its newest")
+    q.add_argument("out", metavar="OUT.png", help="the picture (PNG unless it ends .pdf, .svg, "
+                                                  "...); its folder must exist")
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=run_plot)
     r = ls.add_parser("recover", help="rewrite a killed daemon's file as a valid, indexed MCAP",
@@ -38,12 +43,31 @@ def run_summary(args: argparse.Namespace) -> int:
     from shovel.daemon.jsonio import dumps
     from shovel.daemon.logview import load, summary_text
 
-    _, summary = load(args.file)
-    print(dumps(summary) if args.json else summary_text(summary))
+    summaries = [load(_log_file(f))[1] for f in args.files]
+    if args.json:
+        print(dumps(summaries[0] if len(summaries) == 1 else summaries))
+    else:
+        print("\n\n".join(summary_text(s) for s in summaries))
     return 0
 
 
+def _log_file(arg: str) -> str:
+    """A log file argument: a file as given; a folder stands for its newest ``*.mcap``."""
+    from pathlib import Path
+
+    from shovel.config.errors import LogUnreadable
+
+    p = Path(arg)
+    if not p.is_dir():
+        return arg
+    logs = sorted(p.glob("*.mcap"), key=lambda q: (q.stat().st_mtime, q.name))
+    if not logs:
+        raise LogUnreadable(f"{arg}: a folder with no .mcap log in it")
+    return str(logs[-1])
+
+
 def run_plot(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     from shovel.config.output import picture_file
@@ -52,7 +76,11 @@ def run_plot(args: argparse.Namespace) -> int:
     from shovel.daemon.logview import plot_log
 
     out = picture_file(args.out, "OUT.png")  # before reading: output_error at once
-    out = plot_log(read_log(args.file), out, title=Path(args.file).name)
+    file = _log_file(args.file)
+    print(f"shovel log: reading {file}...", file=sys.stderr, flush=True)
+    contents = read_log(file)
+    print(f"shovel log: drawing {out}...", file=sys.stderr, flush=True)
+    out = plot_log(contents, out, title=Path(file).name)
     print(dumps({"ok": True, "plot": str(out)}) if args.json else f"wrote {out}")
     return 0
 

@@ -5,6 +5,10 @@ the loopback plant: ``--plant real`` the full App. D models with whole-count enc
 ``--plant model`` the controller's own models. Prints a summary, or with ``--json``
 ``{"ok": true, "reached", "steps", "sim_time_s", "collided", "min_clearance",
 "p50_solve_ms", "p99_solve_ms", "max_solve_ms", "fallbacks", "trajectory", ...}``.
+
+Exit codes (docs/reference.md § Exit codes): 0 the goal was reached without a collision,
+3 the simulation ran but did not reach the goal (``--max-steps``, the cut-off) or collided,
+2 bad input.
 """
 
 from __future__ import annotations
@@ -12,11 +16,16 @@ from __future__ import annotations
 import argparse
 import sys
 
+#: exit code of a simulation that ran but did not reach the goal, or collided
+NOT_REACHED = 3
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "sim", help="closed-loop simulation: coarse plan + MPC + loopback plant",
-        description=__doc__.split("\n\n")[1])
+        description=__doc__.split("\n\n")[1] + " Exit 0: reached without collision; 3: "
+                    "ran but not reached, or collided; 2: bad input. Field units: x the "
+                    "shoulder in deg, y the z height in mm (docs/reference.md).")
     p.add_argument("field", metavar="FIELD",
                    help="field file, or the name of one in config/fields/")
     p.add_argument("--start", nargs="+", type=float, metavar="X",
@@ -64,13 +73,17 @@ def run(args: argparse.Namespace) -> int:
                       weights=None if args.weights is None else parse_weights(args.weights),
                       reference=args.reference, cost=args.cost, plant=args.plant,
                       radius=args.radius, margin=args.margin, max_steps=args.max_steps)
+    print(f"shovel sim: simulating {fld.name} ({args.plant} plant)...", file=sys.stderr,
+          flush=True)
     res = simulate(fld, args.start, args.goal, opts, cfg=cfg)
     if args.plot:
+        print(f"shovel sim: drawing {args.plot}...", file=sys.stderr, flush=True)
         plot(res, args.plot)
     out = res.to_json()
+    code = 0 if out["reached"] and not out["collided"] else NOT_REACHED
     if args.json:
         print(dumps(out))
-        return 0
+        return code
     print(f"{fld.name}: {'reached the goal' if out['reached'] else 'did NOT reach the goal'} "
           f"in {out['steps']} steps ({out['sim_time_s']:.2f} s), "
           f"{'COLLIDED' if out['collided'] else 'no collision'}"
@@ -81,4 +94,4 @@ def run(args: argparse.Namespace) -> int:
           f"fallbacks {out['fallbacks']}, steps with slack {out['slack_steps']}")
     if args.plot:
         print(f"plot: {args.plot}", file=sys.stderr)
-    return 0
+    return code
