@@ -31,6 +31,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="MODEL.toml",
                    help="write the fitted model (discrete at the MPC step) into this model "
                         "file; other axes are kept from it or from the rig's model file")
+    p.add_argument("--accept-poor-fit", action="store_true",
+                   help="write --out even when the fit is judged poor (docs/ident.md, "
+                        "'Judging the fit'); without it a poor model is refused, exit 2")
     p.add_argument("--continuous", action="store_true",
                    help="write the continuous model instead (discretized when loaded)")
     p.add_argument("--plot", metavar="BODE.png", help="Bode plot with coherences")
@@ -81,6 +84,31 @@ class _Bar:
         sys.stderr.flush()
 
 
+#: ``[ident]`` setting -> the option that sets it (an option's error names the option)
+FLAGS = {"rate": "--rate", "duration": "--duration", "noise_rms": "--noise-rms",
+         "sine_amplitude": "--amplitude", "sine_frequency": "--sine-frequency",
+         "center": "--center", "seed": "--seed", "order": "--order", "zeros": "--zeros",
+         "resolution": "--resolution", "band": "--band", "min_coherence": "--min-coherence"}
+
+
+def _check_options(base, given: dict) -> None:
+    """Each option given checked alone against ``base`` settings, so that its error names
+    the option (``--duration must be ...``), not the rig file's ``[ident]`` table."""
+    import re
+
+    from shovel.config.errors import InvalidConfig
+    from shovel.config.settings import with_overrides
+
+    for key, value in given.items():
+        if value is None or key not in FLAGS:
+            continue
+        try:
+            with_overrides(base, where="\0", **{key: value})
+        except InvalidConfig as e:
+            msg = re.sub(r"\0:? (" + re.escape(key) + r" )?", "", e.message)
+            raise InvalidConfig(f"{FLAGS[key]}: {msg}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from shovel.config.errors import IdentRefused
     from shovel.config.output import output_file, picture_file
@@ -108,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         if args.axis and args.axis != rec.axis:
             raise IdentRefused(f"{args.from_record} is a record of {rec.axis}, not "
                                f"{args.axis}")
+        _check_options(rec.settings, analysis)
         settings = with_overrides(rec.settings, **analysis)
         kind = str(rec.meta.get("driver", "record"))
         if args.check_sines:
@@ -120,17 +149,28 @@ def run(args: argparse.Namespace) -> int:
             raise IdentRefused("--axis is required (or --from-record FILE.npz)")
         if args.axis not in cfg.axes:
             raise IdentRefused(f"unknown axis {args.axis!r} (axes: {', '.join(cfg.axes)})")
+        options = dict(rate=args.rate, duration=args.duration, noise_rms=args.noise_rms,
+                       sine_amplitude=args.amplitude, sine_frequency=args.sine_frequency,
+                       center=args.center, seed=args.seed, **analysis)
+        _check_options(cfg.ident, options)
         settings = ident_settings(
             cfg, rate=args.rate, duration=args.duration, noise_rms=args.noise_rms,
             sine_amplitude=args.amplitude, sine_frequency=args.sine_frequency,
             center=args.center, seed=args.seed, **analysis)
         rec, sines, kind = _measure(cfg, args, settings)
+    from shovel.config.errors import FitFailed
+    from shovel.ident.quality import judge
+
     ident = identify(rec, cfg.step, settings, sines)
     result = ident.to_json(cfg.step)
     prior = _prior(cfg, rec.axis)
     if kind == "loopback" and prior is not None:
         result["loopback_check"] = ident.compare(prior)
-    if args.out:
+    quality = judge(ident, prior, "the true plant" if kind == "loopback" else
+                    "the rig's model file")
+    result["quality"] = quality.to_json()
+    refuse = quality.problems and args.out and not args.accept_poor_fit
+    if args.out and not refuse:
         model = ident.continuous if args.continuous else ident.discrete
         p = write_model_file(args.out, cfg, model,
                              header=f"{rec.axis} identified by shovel ident ({kind}, "
@@ -144,11 +184,32 @@ def run(args: argparse.Namespace) -> int:
                   "true plant (loopback)" if kind == "loopback" else "rig model file",
                   ident.sines, title=f"{rec.axis}: measured H, fitted model, coherence")
         result["plot"] = str(args.plot)
+    refused = None
+    if refuse:  # one JSON object with --json: the result, marked as the error it is
+        refused = FitFailed(f"the fit is poor ({len(quality.problems)} problem(s)): not "
+                            f"written to {args.out} (measure longer, e.g. --duration 60, or "
+                            f"--accept-poor-fit)")
+        result.update(refused.to_json())
     if args.json:
         print(dumps(result))
     else:
         _print_summary(result)
+    _say_quality(quality)
+    if refused is not None:
+        if not args.json:
+            print(f"shovel ident: {refused.code}: {refused.message}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _say_quality(q) -> None:  # noqa: ANN001 - an ident.quality.Quality
+    """The judgement, loudly, on stderr (also with --json: the JSON has it as well)."""
+    if q.problems:
+        print("shovel ident: POOR FIT, do not drive the rig with this model:", file=sys.stderr)
+        for p in q.problems:
+            print(f"  - {p}", file=sys.stderr)
+    for w in q.warnings:
+        print(f"shovel ident: WARNING: {w}", file=sys.stderr)
 
 
 def _prior(cfg, axis: str):

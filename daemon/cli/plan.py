@@ -16,7 +16,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "plan", help="plan the shortest collision-free route through an obstacle field",
         description="Plan the shortest collision-free route (visibility graph + Dijkstra, "
                     "report §4.1-4.2). FIELD is a JSON field file or the name of one in "
-                    "config/fields/ (e.g. narrow-passage).")
+                    "config/fields/ (e.g. narrow-passage). Coordinates are in field units, "
+                    "the axes of the rig's plane: on the default rig x is the shoulder angle "
+                    "in degrees and y the z height in mm above the work origin "
+                    "(docs/reference.md § Units).")
     p.add_argument("field", metavar="FIELD", help="field file, or a name in config/fields/")
     p.add_argument("--start", nargs="+", type=float, metavar="X",
                    help="start point X Y (X Y Z in a 3D field; default: the field's own)")
@@ -25,7 +28,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--margin", type=float, default=0.0, metavar="M",
                    help="grow every obstacle by M on each side (report §6, fig. 6.1)")
     p.add_argument("--radius", type=float, default=0.0, metavar="R",
-                   help="minimum turning radius (report §4.3-4.4); 0: straight lines")
+                   help="minimum turning radius in field units (report §4.3-4.4; 0: straight "
+                        "lines); in the deg x mm plane R is R deg across and R mm up, a "
+                        "circle only in field units (docs/reference.md § Units)")
     p.add_argument("--turn", choices=("circle", "ellipse"), default="circle",
                    help="turning circle of --radius, or the turning ellipse of the axis "
                         "limits (report §4.5)")
@@ -114,6 +119,14 @@ def _turning_args(args: argparse.Namespace, space):  # noqa: ANN001, ANN202
         raise InvalidConfig("--turn ellipse takes its size from the axis limits, not "
                             "--radius")
     if args.axis_limits is not None:
+        need = 2 * space.dim
+        if len(args.axis_limits) != need:  # (the API's two semi-axes are not an option here)
+            names = " ".join(f"V{a} A{a}" for a in "XYZ"[:space.dim])
+            raise InvalidConfig(f"--axis-limits takes {need} numbers in a {space.dim}D field, "
+                                f"{names} (velocity and acceleration per axis), got "
+                                f"{len(args.axis_limits)}")
+        if not all(math.isfinite(v) and v > 0 for v in args.axis_limits):
+            raise InvalidConfig("--axis-limits must be finite numbers > 0")
         return args.axis_limits
     from shovel.config.rig import load_config
 
