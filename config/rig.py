@@ -7,7 +7,7 @@ own here (``[rig]``, ``[plane]``, ``[axes.NAME]``, ``[models]``, ``[field]``,
 back ends, ``[daemon]``, ``[log]``, ``[bus]``, ``[mpc]``, ``[ident]``). A key or a table
 that names nothing is refused with its name and the allowed ones.
 Paths in the file are resolved relative to the file's folder, except ``[field] path``,
-which (as in DESIGN.md) is relative to the project folder that holds ``config/``.
+which (docs/reference.md) is relative to the project folder that holds ``config/``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The Zenoh side of the daemon and of its clients (keys of DESIGN.md, rig ``R``).
+"""The Zenoh side of the daemon and of its clients (keys of docs/reference.md, rig ``R``).
 
 =====================  ================  ==============================================
 key                    kind              payload

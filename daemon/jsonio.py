@@ -1,4 +1,4 @@
-"""JSON as every part of the daemon writes it: full precision, never NaN (DESIGN: JSON
+"""JSON as every part of the daemon writes it: full precision, never NaN (docs/reference.md: JSON
 numbers are printed at full precision)."""
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ monotonic time they were taken. A fault always leaves the outputs at zero and ra
 :class:`DriverFault`.
 
 :class:`SafeDriver` is the base of every back end. Its public ``read``/``write``/``stop``
-apply the same safety to all of them (DESIGN.md: encoder ranges end-stop to end-stop):
+apply the same safety to all of them (docs/reference.md: encoder ranges end-stop to end-stop):
 
 * commands are clamped to ``[-max_command, max_command]`` (``max_command`` <= 1);
 * soft end-stops: within ``soft_margin_counts`` of an end of the axis's encoder range, a

@@ -1,5 +1,6 @@
 """One interface suite, parametrized over the back ends, each against its simulator:
-what a driver must do (ch. 2, App. B, DESIGN.md) and every fault path of the safety layer."""
+what a driver must do (ch. 2, App. B, docs/reference.md) and every fault path of the safety
+layer."""
 
 import json
 import math

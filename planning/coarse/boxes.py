@@ -4,7 +4,7 @@ One module for the plane (report §4.1) and for space (§8): every function here
 ``(n, dim)`` arrays of closed boxes ``[mins, maxs]`` for ``dim`` 2 or 3, and the
 visibility graphs of both (:mod:`.visibility`, :mod:`.visibility3d`) and the turning
 searches (:mod:`.turning`, :mod:`.turning3d`) call it. Free space is the closure of
-what the boxes leave (DESIGN.md): a point is blocked iff it lies in the interior of
+what the boxes leave (docs/reference.md): a point is blocked iff it lies in the interior of
 their *union*.
 
 Directions

@@ -1,6 +1,6 @@
 """Obstacle fields: parsing, validation, growing, and the point-in-obstacle predicate.
 
-The format is the contract of DESIGN.md::
+The format is the contract of docs/reference.md ("Obstacle field file")::
 
     {"name": "narrow-passage",
      "bounds": [xmin, ymin, xmax, ymax],
@@ -284,7 +284,7 @@ def points_in_obstacles(mins: np.ndarray, maxs: np.ndarray, points: np.ndarray,
     orthant cones, so ``p`` is interior to the union iff every one of the ``2**dim`` open
     orthants around ``p`` is covered by a closed box containing ``p``. This treats a
     seam between two boxes sharing a face as blocked and a corner-to-corner contact as
-    free, as DESIGN.md requires. Vectorized over ``(points, boxes)``.
+    free, as docs/reference.md requires. Vectorized over ``(points, boxes)``.
 
     Returns a boolean array of shape ``(len(points),)``.
     """

@@ -40,7 +40,7 @@ class Plan:
     edges_pruned : edges removed by pruning (fig. 4.1b keeps ``edges - edges_pruned``).
     graph : the graph searched.
     field : the field as planned (grown by the margin).
-    segments : the route as DESIGN.md segments (``line`` only without a turning radius).
+    segments : the route as docs/reference.md segments (``line`` only without a turning radius).
     smooth_length : length along ``segments`` (equal to ``length`` for radius 0).
     """
 
@@ -57,7 +57,7 @@ class Plan:
     turning: Any = None     # the TurningRoute (shape, statistics) with turning limits
 
     def to_json(self) -> dict:
-        """The ``shovel plan --json`` success object (DESIGN.md)."""
+        """The ``shovel plan --json`` success object (docs/reference.md)."""
         return {"ok": True, "length": float(self.length),
                 "waypoints": self.waypoints.tolist(),
                 "nodes": int(self.nodes), "edges": int(self.edges),
@@ -99,7 +99,7 @@ def polyline_length(points: np.ndarray) -> float:
 
 
 def line_segments(waypoints: np.ndarray) -> list[dict]:
-    """The route as DESIGN.md ``line`` segments."""
+    """The route as ``line`` segments (docs/reference.md)."""
     return [{"type": "line", "from": a.tolist(), "to": b.tolist()}
             for a, b in zip(waypoints[:-1], waypoints[1:], strict=True)]
 

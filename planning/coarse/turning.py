@@ -477,7 +477,7 @@ class TurningRoute:
     nodes: list[int]                 # visibility-graph nodes, start ... goal
     waypoints: np.ndarray            # (K, 2) the straight-line route through those nodes
     length: float                    # length of the straight-line route
-    segments: list[dict]             # the smooth route (DESIGN.md segment objects)
+    segments: list[dict]             # the smooth route (docs/reference.md segments)
     smooth_length: float             # its length
     shape: TurnShape
     states: int = 0                  # search states (node, heading)
@@ -782,7 +782,7 @@ def route_of(tg: TurningGraph, graph: Any, back: list[int], smooth: float,
     """Phase 3 of :func:`turning_dijkstra`: the route of §4.4 step 8 from the chain of
     states the search found — the transitions between consecutive states (one per pair:
     one edge per node pair), the nodes they visit and the smooth route along them
-    (DESIGN.md segments, :func:`_segments`)."""
+    (docs/reference.md segments, :func:`_segments`)."""
     route_states = back[::-1]
     chain = []
     for a, b in zip(route_states[:-1], route_states[1:], strict=True):
@@ -800,7 +800,7 @@ def route_of(tg: TurningGraph, graph: Any, back: list[int], smooth: float,
 
 
 def _segments(chain: list[int], tg: TurningGraph, shape: TurnShape) -> list[dict]:
-    """The smooth route of a chain of transitions as DESIGN.md segment objects."""
+    """The smooth route of a chain of transitions as segment objects (docs/reference.md)."""
     conns, pts, scale = tg.connections, tg.pts, tg.scale
     tr_out, tr_in, tr_edge, tail, head = tg.out_row, tg.in_row, tg.edge, conns.tail, conns.head
     ht_rows, ht = conns.turn_rows, conns.turns

@@ -406,7 +406,7 @@ class _TurnOffers:
 
 def _segments(chain: list[int], pts: np.ndarray, scale: np.ndarray, shape: TurnShape,
               turn_of: dict) -> list[dict]:
-    """The smooth route along ``chain`` as DESIGN.md segment objects (true coordinates).
+    """The smooth route along ``chain`` as segment objects (docs/reference.md; true coordinates).
 
     A 3D arc adds ``normal`` and ``sweep``: in the space divided by the semi-axes it is a
     unit circle about ``center``, swept by ``sweep`` radians from ``from`` to ``to``

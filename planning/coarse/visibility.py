@@ -5,7 +5,7 @@ plus the start and the goal (in a 3D field also points along the box edges,
 :mod:`.visibility3d`). Two nodes are joined when the segment between them enters no
 obstacle interior: it may run along an edge or pass exactly through a corner, but not
 run along a *seam* where two boxes share an edge (free space is the closure of what the
-boxes leave, DESIGN.md). Pruning (§4.1, fig. 4.2) drops every edge whose extension by a
+boxes leave, docs/reference.md). Pruning (§4.1, fig. 4.2) drops every edge whose extension by a
 small ε past a corner end enters an obstacle: such an edge can never be on a shortest path
 unless that end is the start or the goal.
 
@@ -178,7 +178,7 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
 
     Exact up to a length tolerance of ``REL_TOL`` times the field's size: running along an edge
     (or a face) or through a corner is allowed, running along a seam is not (§4.1,
-    DESIGN.md). Vectorized: boxes are sorted by distance from each segment's start and
+    docs/reference.md). Vectorized: boxes are sorted by distance from each segment's start and
     tested in rounds (module docstring). Any dimension.
 
     Parameters

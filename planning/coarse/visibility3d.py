@@ -56,7 +56,7 @@ The segment test and the graph's skeleton are the plane's
 space's pieces (:data:`SPACE`): the edge points as nodes, the direction index on the faces
 of a cube, and the seams of space.
 
-Free space is the closure of what the boxes leave (DESIGN.md), so a segment is blocked
+Free space is the closure of what the boxes leave (docs/reference.md), so a segment is blocked
 iff a piece of positive length lies in the interior of the *union* of the boxes.
 
 * A segment that does not lie in a face plane of any box it touches can reach the union's

@@ -1,6 +1,7 @@
 """Axis models: loading the identified models of App. D, discretizing them at the step.
 
-Assumptions (DESIGN.md, "The report's facts"), made here where the models are loaded:
+Assumptions (docs/reference.md, "The report's facts the code assumes"), made here where
+the models are loaded:
 
 * the input of every model is the normalized amplifier command in ``[-1, 1]`` (dSPACE
   scales 0-10 V to 0-1), the output is encoder counts; with these the shoulder and z
