@@ -34,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="shovel",
         description="Optimal collision-free paths for a mining shovel's bucket (UMI RT100 rig).")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # dest "subcommand": `shovel cmd` has an argument of its own named command
+    sub = parser.add_subparsers(dest="subcommand", metavar="COMMAND")
     sub.required = True
     for module in COMMANDS.values():
         importlib.import_module(module).add_parser(sub)
@@ -52,10 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, "json", False):
             print(dumps(e.to_json()))
         else:
-            print(f"shovel {args.command}: {e.code}: {e.message}", file=sys.stderr)
+            print(f"shovel {args.subcommand}: {e.code}: {e.message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"shovel {args.command}: interrupted", file=sys.stderr)
+        print(f"shovel {args.subcommand}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
         return 0

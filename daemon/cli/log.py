@@ -67,20 +67,20 @@ def _log_file(arg: str) -> str:
 
 
 def run_plot(args: argparse.Namespace) -> int:
-    import sys
     from pathlib import Path
 
     from shovel.config.output import picture_file
+    from shovel.daemon.cli.progress import saying
     from shovel.daemon.jsonio import dumps
     from shovel.daemon.logger import read_log
     from shovel.daemon.logview import plot_log
 
     out = picture_file(args.out, "OUT.png")  # before reading: output_error at once
     file = _log_file(args.file)
-    print(f"shovel log: reading {file}...", file=sys.stderr, flush=True)
-    contents = read_log(file)
-    print(f"shovel log: drawing {out}...", file=sys.stderr, flush=True)
-    out = plot_log(contents, out, title=Path(file).name)
+    with saying("shovel log", f"reading {file}"):
+        contents = read_log(file)
+    with saying("shovel log", f"drawing {out}", after=1.0):
+        out = plot_log(contents, out, title=Path(file).name)
     print(dumps({"ok": True, "plot": str(out)}) if args.json else f"wrote {out}")
     return 0
 

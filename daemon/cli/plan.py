@@ -56,7 +56,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
-    from shovel.config.errors import InvalidField, PlanningError
+    from shovel.config.errors import InvalidConfig, InvalidField, PlanningError
     from shovel.daemon.jsonio import dumps
     from shovel.planning.coarse.field import load_field
     from shovel.planning.coarse.planner import plan
@@ -69,6 +69,9 @@ def run(args: argparse.Namespace) -> int:
         args.plot = str(picture_file(args.plot))
     field = load_field(args.field)
     space = space_of(field.dim)
+    if args.edge_spacing is not None and field.dim != 3:
+        raise InvalidConfig(f"--edge-spacing places points along box edges in a 3D field; "
+                            f"{field.name} is {field.dim}D")
     limits = _turning_args(args, space)
     try:
         result = plan(field, start=args.start, goal=args.goal, margin=args.margin,

@@ -73,12 +73,13 @@ def run(args: argparse.Namespace) -> int:
                       weights=None if args.weights is None else parse_weights(args.weights),
                       reference=args.reference, cost=args.cost, plant=args.plant,
                       radius=args.radius, margin=args.margin, max_steps=args.max_steps)
-    print(f"shovel sim: simulating {fld.name} ({args.plant} plant)...", file=sys.stderr,
-          flush=True)
-    res = simulate(fld, args.start, args.goal, opts, cfg=cfg)
+    from shovel.daemon.cli.progress import saying
+
+    with saying("shovel sim", f"simulating {fld.name} ({args.plant} plant)"):
+        res = simulate(fld, args.start, args.goal, opts, cfg=cfg)
     if args.plot:
-        print(f"shovel sim: drawing {args.plot}...", file=sys.stderr, flush=True)
-        plot(res, args.plot)
+        with saying("shovel sim", f"drawing {args.plot}", after=1.0):
+            plot(res, args.plot)
     out = res.to_json()
     code = 0 if out["reached"] and not out["collided"] else NOT_REACHED
     if args.json:
