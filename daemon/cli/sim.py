@@ -63,6 +63,10 @@ def run(args: argparse.Namespace) -> int:
         from shovel.config.output import picture_file
 
         args.plot = str(picture_file(args.plot))
+    if args.max_steps is not None and args.max_steps < 1:
+        from shovel.config.errors import InvalidConfig
+
+        raise InvalidConfig(f"--max-steps must be >= 1, got {args.max_steps}")
     fld = load_field(args.field)
     if args.config is None:  # the rig of the field's dimension (3D: docs/field3d.md)
         from shovel.planning.coarse.space import space_of
@@ -75,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
                       radius=args.radius, margin=args.margin, max_steps=args.max_steps)
     from shovel.daemon.cli.progress import saying
 
-    with saying("shovel sim", f"simulating {fld.name} ({args.plant} plant)"):
+    # announced only past a few seconds: a mistake found while setting up stays one line
+    with saying("shovel sim", f"simulating {fld.name} ({args.plant} plant)", after=5.0):
         res = simulate(fld, args.start, args.goal, opts, cfg=cfg)
     if args.plot:
         with saying("shovel sim", f"drawing {args.plot}", after=1.0):

@@ -1,0 +1,247 @@
+"""A newcomer's mistakes, every subcommand (issue 19): the real ``shovel`` command line in a
+subprocess, in an empty folder, with the inputs a user types wrong. None may print a
+traceback; each exits 2 (argparse's usage errors too) with one line on stderr naming the
+error's code (docs/reference.md § Exit codes), or one JSON object with ``--json``.
+
+The cheap cases (no daemon start, no experiment) run in ``make test-fast``; the rest, and
+the failed daemon starts (port taken, bad endpoint, missing serial and CAN devices: one
+line, exit 2, no log file left), are ``slow``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from shovel.config import CONFIG_DIR
+
+SHOVEL = [sys.executable, "-m", "shovel.daemon"]
+#: nothing listens here: the client commands' "no daemon" path, without a real rig's port
+NOBODY = "tcp/127.0.0.1:9"
+slow = pytest.mark.slow
+
+
+def shovel(cwd: Path, *argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(SHOVEL + list(argv), cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, stdin=subprocess.DEVNULL, env=env)
+
+
+@pytest.fixture
+def desk(tmp_path: Path) -> Path:
+    """An empty working folder with a few broken files a user might have."""
+    (tmp_path / "bad.json").write_text("{")
+    (tmp_path / "notlog.mcap").write_text("hello")
+    (tmp_path / "bad.npz").write_text("x")
+    (tmp_path / "empty").mkdir()
+    return tmp_path
+
+
+# (argv, the error code in the message (None: an argparse usage error), fast?)
+CASES = [
+    # plan
+    (["plan"], None, True),
+    (["plan", "nope"], "invalid_field", True),
+    (["plan", "bad.json"], "invalid_field", True),
+    (["plan", "narrow-passage", "--start", "1"], "invalid_field", True),
+    (["plan", "narrow-passage", "--start", "nan", "3"], "invalid_field", False),
+    (["plan", "narrow-passage", "--radius", "-1"], "invalid_field", False),
+    (["plan", "narrow-passage", "--margin", "inf"], "invalid_field", False),
+    (["plan", "narrow-passage", "--sample", "0"], "invalid_config", False),
+    (["plan", "narrow-passage", "--edge-spacing", "1"], "invalid_config", False),
+    (["plan", "truck-3d", "--edge-spacing", "-1"], "invalid_field", False),
+    (["plan", "start-in-block"], "start_in_obstacle", False),
+    (["plan", "narrow-passage", "--goal", "100", "100"], "out_of_bounds", False),
+    (["plan", "narrow-passage", "--radius", "1e300"], "no_path", False),
+    (["plan", "narrow-passage", "--turn", "ellipse", "--axis-limits", "1", "2"],
+     "invalid_config", True),
+    (["plan", "narrow-passage", "--turn", "ellipse", "--radius", "2"], "invalid_config", False),
+    (["plan", "narrow-passage", "--turn", "ellipse", "--config", "nope.toml"],
+     "invalid_config", False),
+    (["plan", "narrow-passage", "--plot", "missing/route.png"], "output_error", True),
+    (["plan", "narrow-passage", "--plot", "route.bogus"], "output_error", False),
+    (["plan", "narrow-passage", "--plot", "empty"], "output_error", False),
+    # sim
+    (["sim", "nope"], "invalid_field", False),
+    (["sim", "narrow-passage", "--dt", "0"], "invalid_config", True),
+    (["sim", "narrow-passage", "--horizon", "0"], "invalid_config", False),
+    (["sim", "narrow-passage", "--control-horizon", "9"], "invalid_config", False),
+    (["sim", "narrow-passage", "--weights", "W9"], "invalid_config", False),
+    (["sim", "narrow-passage", "--max-steps", "0"], "invalid_config", False),
+    (["sim", "narrow-passage", "--config", "nope.toml"], "invalid_config", False),
+    (["sim", "narrow-passage", "--start", "1", "2", "3"], "invalid_field", False),
+    (["sim", "narrow-passage", "--plot", "missing/sim.png"], "output_error", True),
+    # goal, watch, cmd, jog (no daemon anywhere)
+    (["goal"], None, False),
+    (["goal", "nan", "3"], "invalid_goal", True),
+    (["goal", "1", "2", "--timeout", "0"], "invalid_goal", False),
+    (["goal", "1", "2", "--radius", "-1"], "invalid_goal", False),
+    (["goal", "1", "2", "--connect", NOBODY], "no_daemon", True),
+    (["goal", "1", "2", "--connect", "bogus"], "bus_error", False),
+    (["goal", "1", "2", "--rig", "a/b"], "invalid_config", False),
+    (["goal", "1", "2", "--field", "bad.json"], "invalid_field", False),
+    (["goal", "1", "2", "--zenoh-config", "nope.json5"], "bus_error", False),
+    (["watch", "--connect", "bogus"], "bus_error", False),
+    (["watch", "--rig", "a b"], "invalid_config", False),
+    (["cmd", "bogus"], None, False),
+    (["cmd", "stop", "--connect", NOBODY], "no_daemon", True),
+    (["jog"], None, False),
+    (["jog", "shoulder", "nan"], "invalid_config", False),
+    (["jog", "shoulder", "1", "--connect", NOBODY], "no_daemon", False),
+    # log
+    (["log"], None, False),
+    (["log", "summary", "nope.mcap"], "log_unreadable", True),
+    (["log", "summary", "notlog.mcap"], "log_unreadable", False),
+    (["log", "summary", "empty"], "log_unreadable", False),
+    (["log", "summary", "notlog.mcap", "nope.mcap"], "log_unreadable", False),
+    (["log", "plot", "nope.mcap", "out.png"], "log_unreadable", False),
+    (["log", "plot", "notlog.mcap", "missing/x.png"], "output_error", True),
+    (["log", "recover", "notlog.mcap", "out.mcap"], "log_unreadable", False),
+    # ident
+    (["ident"], "ident_refused", True),
+    (["ident", "--axis", "nope"], "ident_refused", False),
+    (["ident", "--axis", "z", "--duration", "-1"], "invalid_config", True),
+    (["ident", "--axis", "z", "--rate", "nan"], "invalid_config", False),
+    (["ident", "--axis", "z", "--band", "5", "1"], "invalid_config", False),
+    (["ident", "--axis", "z", "--order", "0"], "invalid_config", False),
+    (["ident", "--axis", "z", "--driver", "bogus"], "invalid_config", False),
+    (["ident", "--axis", "z", "--out", "missing/z.toml"], "output_error", True),
+    (["ident", "--axis", "z", "--plot", "missing/bode.png"], "output_error", False),
+    (["ident", "--from-record", "nope.npz"], "invalid_record", False),
+    (["ident", "--from-record", "bad.npz"], "invalid_record", False),
+    (["ident", "--axis", "z", "--duration", "10", "--out", "z.toml"], "fit_failed", False),
+    # study
+    (["study", "nope"], "unknown_study", True),
+    (["study", "weights", "--jobs", "0"], None, False),
+    (["study", "weights", "--constrained", "bad.json"], "invalid_field", False),
+    (["study", "weights", "--config", "nope.toml"], "invalid_config", False),
+    (["study", "all", "--replot", "--out", "empty"], "missing_results", False),
+    (["study", "all", "--out", "bad.json"], "output_error", True),
+    # run (cheap ones: refused before anything starts)
+    (["run", "--config", "nope.toml"], "invalid_config", False),
+    (["run", "--rig", "a b"], "invalid_config", False),
+    (["run", "--sim-start", "1"], "invalid_config", False),
+    (["run", "--driver", "serial", "--sim-start", "1", "16"], "invalid_config", False),
+]
+
+
+def _id(case) -> str:
+    return " ".join(case[0])[:60] or "(none)"
+
+
+def check(r: subprocess.CompletedProcess, code: str | None, argv: list[str]) -> None:
+    both = r.stdout + r.stderr
+    assert "Traceback" not in both, both
+    assert r.returncode == 2, (r.returncode, both)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    if code is None:  # argparse: its usage, then one "error:" line
+        assert lines and "error:" in lines[-1], both
+        return
+    if code == "fit_failed":  # the verdict's lines, then the error line
+        assert any("POOR FIT" in ln for ln in lines) and code in lines[-1], both
+        return
+    assert len(lines) == 1, both
+    assert lines[0].startswith(f"shovel {argv[0]}: {code}: "), both
+
+
+@pytest.mark.parametrize("argv, code", [
+    pytest.param(a, c, marks=() if fast else slow, id=_id((a, c, fast)))
+    for a, c, fast in CASES])
+def test_a_mistake_is_one_line_and_exit_2(desk, argv, code):
+    r = shovel(desk, *argv)
+    check(r, code, argv)
+    assert not (desk / "missing").exists()   # no folder made behind the user's back
+
+
+@pytest.mark.parametrize("argv, code", [
+    pytest.param(a, c, marks=() if fast else slow, id=_id((a, c, fast)))
+    for a, c, fast in CASES if c is not None and c != "fit_failed" and a[0] != "run"
+    and a[0] != "watch" and a[:2] != ["log", "recover"]])
+def test_with_json_a_mistake_is_one_json_object(desk, argv, code):
+    r = shovel(desk, *argv, "--json")
+    assert "Traceback" not in r.stdout + r.stderr
+    assert r.returncode == 2, r.stdout + r.stderr
+    js = json.loads(r.stdout)     # exactly one object on stdout
+    assert js["ok"] is False and js["error"] == code and js["message"]
+
+
+def test_sim_that_does_not_arrive_exits_3_and_says_so(desk):
+    r = shovel(desk, "sim", "narrow-passage", "--max-steps", "3", "--json")
+    assert r.returncode == 3 and "Traceback" not in r.stderr
+    js = json.loads(r.stdout)
+    assert js["ok"] is True and js["reached"] is False and js["steps"] == 3
+
+
+# -- failed daemon starts: one line, exit 2, no traceback (planner child), no log ----------
+
+def _rig_with(tmp: Path, **driver: str) -> Path:
+    """The default rig file with its [driver.KIND] device pointed at one that is missing."""
+    text = (CONFIG_DIR / "rig.toml").read_text()
+    text = text.replace('path = "models/rt100.toml"',
+                        f'path = "{(CONFIG_DIR / "models" / "rt100.toml").as_posix()}"')
+    text = text.replace('path = "config/fields/narrow-passage.json"',
+                        f'path = "{(CONFIG_DIR / "fields" / "narrow-passage.json").as_posix()}"')
+    for old, new in driver.items():
+        assert old in text
+        text = text.replace(old, new)
+    p = tmp / "rig.toml"
+    p.write_text(text)
+    return p
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _failed_start(desk: Path, code: str, *argv: str) -> str:
+    logs = desk / "logs"
+    r = shovel(desk, "run", "--log-dir", str(logs), *argv, timeout=120)
+    both = r.stdout + r.stderr
+    assert "Traceback" not in both and "BrokenPipe" not in both, both
+    assert r.returncode == 2, both
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"shovel run: {code}: "), both
+    assert not list(logs.glob("*.mcap")) if logs.exists() else True, both
+    return lines[0]
+
+
+@slow
+def test_run_on_a_port_in_use(desk):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        line = _failed_start(desk, "listen_failed", "--listen", f"tcp/127.0.0.1:{port}")
+    assert "in use" in line
+
+
+@slow
+@pytest.mark.parametrize("endpoint", ["bogus", "tcp/127.0.0.1:99999"])
+def test_run_with_a_bad_listen_endpoint(desk, endpoint):
+    line = _failed_start(desk, "bus_error", "--listen", endpoint)
+    assert endpoint in line and ".rs:" not in line   # no Rust source locations
+
+
+@slow
+def test_run_with_the_serial_device_missing(desk):
+    rig = _rig_with(desk, **{'port = "/dev/ttyUSB0"': 'port = "/dev/shovel-test-missing"'})
+    line = _failed_start(desk, "startup_failed", "--config", str(rig), "--driver", "serial",
+                         "--listen", f"tcp/127.0.0.1:{_free_port()}")
+    assert "/dev/shovel-test-missing" in line
+
+
+@slow
+def test_run_with_the_can_device_missing(desk):
+    rig = _rig_with(desk, **{'channel = "can0"': 'channel = "shovelmissing0"'})
+    _failed_start(desk, "startup_failed", "--config", str(rig), "--driver", "can",
+                  "--listen", f"tcp/127.0.0.1:{_free_port()}")
