@@ -80,7 +80,8 @@ def _draw_edges(ax: Any, points: np.ndarray, edges: np.ndarray, color: str,
 
 def _draw_route(ax: Any, plan: Plan) -> None:
     w = plan.waypoints
-    ax.plot(w[:, 0], w[:, 1], color="tab:red", lw=2.2, zorder=4)
+    ax.plot(w[:, 0], w[:, 1], color="tab:red", lw=2.2, zorder=4,
+            label=f"route, length {plan.length:.6g}")
     ax.plot(w[1:-1, 0], w[1:-1, 1], "o", color="tab:red", ms=3.5, zorder=5)
     if plan.turning is not None:   # the smooth route and its turning circles (§4.3-4.5)
         from shovel.planning.coarse.turning import draw_smooth_route
@@ -134,15 +135,34 @@ def plot_plan(plan: Plan, out: str | Path, title: str | None = None,
         ax.plot(g.points[2:, 0], g.points[2:, 1], ".", color="0.1", ms=3, zorder=3)
         ax.set_title(label, fontsize=10)
         _frame(ax, plan, units)
-        if equal_aspect:
-            ax.set_aspect("equal")
+    # turning circles are circles in field units: drawn as such on equal axes scales when
+    # the field's shape allows a readable picture, else the title says they are scaled
+    scale_note = ""
+    if plan.turning is not None and not equal_aspect:
+        lo, hi = padded_extent([g.points] + ([plan.field.bounds]
+                                             if plan.field.bounds is not None else []))
+        w, h = hi - lo
+        if w > 0 and h > 0 and 1 / 2.5 <= h / w <= 2.5:
+            equal_aspect = True
+        else:
+            scale_note = "; axes not to scale: turning circles look like ellipses"
+    if equal_aspect:
+        for ax in axes:
+            ax.set_aspect("equal", adjustable="datalim")
     _draw_route(axes[1], plan)
     for ax in axes:
         _draw_ends(ax, g.points[g.start], g.points[g.goal])
     axes[1].legend(loc="best", fontsize=8)
     grown = f" (obstacles grown by {plan.field.margin:g})" if plan.field.margin else ""
-    fig.suptitle(title or plan.field.name + grown)
+    fig.suptitle((title or plan.field.name + grown) + _units_note(units) + scale_note)
     return save(fig, out, dpi=110)
+
+
+def _units_note(units: tuple[str, ...] | None) -> str:
+    """``" — x: shoulder [deg], y: z [mm]"`` for a title (the field's units)."""
+    if not units or not any(units):
+        return ""
+    return " — " + ", ".join(f"{n}: {u}" for n, u in zip("xyz", units, strict=False) if u)
 
 
 def plot_field(field: Any, out: str | Path, start: Any = None, goal: Any = None,

@@ -144,9 +144,11 @@ def plot_plan_3d(plan: Any, out: str | Path, title: str | None = None,
     route = _dense_route(plan)
     spacing = plan.edge_spacing_rule
     head = title or plan.field.name
+    # the graph's counts as `shovel plan` prints them: all edges, and how many pruned
+    edges = (f"{plan.edges} edges, {plan.edges_pruned} pruned" if plan.edges >= 0 else
+             f"{len(g.edges)} edges after pruning")
     text = (f"{head}: route {plan.length:.6g} ({len(plan.waypoints) - 2} bends, "
-            f"{plan.bends_on_edges} on edges); graph {plan.nodes} nodes, "
-            f"{len(g.edges)} edges; {spacing}")
+            f"{plan.bends_on_edges} on edges); graph {plan.nodes} nodes, {edges}; {spacing}")
     if plan.smooth_length != plan.length:
         text += f"; smooth route {plan.smooth_length:.6g}"
     return plot_field_3d(plan.field, out, route=route, start=g.points[g.start],
