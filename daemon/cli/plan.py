@@ -128,8 +128,6 @@ def _turning_args(args: argparse.Namespace, space):  # noqa: ANN001, ANN202
             raise InvalidConfig(f"--axis-limits takes {need} numbers in a {space.dim}D field, "
                                 f"{names} (velocity and acceleration per axis), got "
                                 f"{len(args.axis_limits)}")
-        if not all(math.isfinite(v) and v > 0 for v in args.axis_limits):
-            raise InvalidConfig("--axis-limits must be finite numbers > 0")
         return args.axis_limits
     from shovel.config.rig import load_config
 
