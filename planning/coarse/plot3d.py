@@ -96,7 +96,7 @@ def _draw_projection(ax: Any, field: Any, route: np.ndarray | None, start: Any, 
             ax.add_patch(Rectangle((p[a], p[b]), q[a] - p[a], q[b] - p[b], fc="0.2",
                                    alpha=0.25, ec="none", zorder=1.1))
     if route is not None:
-        ax.plot(route[:, a], route[:, b], color="tab:red", lw=2.0, zorder=4)
+        ax.plot(route[:, a], route[:, b], color="tab:red", lw=2.0, zorder=4, label="route")
         ax.plot(route[1:-1, a], route[1:-1, b], "o", color="tab:red", ms=3, zorder=5)
     for pts, style in lines or []:
         ax.plot(pts[:, a], pts[:, b], zorder=4, **style)
