@@ -244,8 +244,9 @@ def test_bus_client_without_daemon():
     bus.open()
     try:
         with BusClient("rt100", [ep]) as client:  # a daemon, but for another rig
-            with pytest.raises(NoDaemon, match="no daemon answered"):
-                client.query("cmd", {"cmd": "stop"}, timeout=0.5)
+            # nothing serves the key: said at once, naming the rig that is there
+            with pytest.raises(NoDaemon, match="no rig named 'rt100'.*there: other"):
+                client.query("cmd", {"cmd": "stop"}, timeout=5.0)
             assert not client.alive(timeout=0.3)
     finally:
         bus.close()
