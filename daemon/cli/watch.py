@@ -88,8 +88,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             while count is None or shown < count:
                 if not fresh.wait(args.timeout):
+                    rigs = [r for r in c.rigs() if r != args.rig]
+                    hint = (f"; the rig(s) there: {', '.join(rigs)} (choose one with --rig)"
+                            if rigs else "")
                     raise NoDaemon(f"no state on shovel/{args.rig}/state for "
-                                   f"{args.timeout:g} s")
+                                   f"{args.timeout:g} s{hint}")
                 fresh.clear()
                 s = latest["s"]
                 if args.json:
