@@ -245,3 +245,79 @@ def test_run_with_the_can_device_missing(desk):
     rig = _rig_with(desk, **{'channel = "can0"': 'channel = "shovelmissing0"'})
     _failed_start(desk, "startup_failed", "--config", str(rig), "--driver", "can",
                   "--listen", f"tcp/127.0.0.1:{_free_port()}")
+
+
+# -- several logs, progress, the real names of outputs ------------------------------------
+
+def _two_logs(folder: Path) -> list[Path]:
+    import time
+
+    from shovel.daemon.logger import McapLogger
+
+    paths = []
+    for rig in ("rt100", "rt100b"):
+        log = McapLogger(folder, rig)
+        log.start()
+        log.log("/state", {"t": 0.0, "cycle": 0, "mode": "idle", "plane": [1.0, 16.0]})
+        log.close()
+        paths.append(log.path)
+        time.sleep(0.05)          # distinct modification times: the second is the newest
+    return paths
+
+
+def test_log_summary_takes_several_files_and_a_folder(tmp_path):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    a, b = _two_logs(logs)
+    r = shovel(tmp_path, "log", "summary", str(a), str(b), "--json")
+    assert r.returncode == 0, r.stderr
+    js = json.loads(r.stdout)
+    assert [s["file"] for s in js] == [str(a), str(b)]
+    r = shovel(tmp_path, "log", "summary", "logs", "--json")      # a folder: its newest
+    assert r.returncode == 0 and json.loads(r.stdout)["file"] == f"logs/{b.name}", r.stderr
+    r = shovel(tmp_path, "log", "summary", *(str(p) for p in sorted(logs.glob("*.mcap"))))
+    assert r.returncode == 0 and r.stdout.count("finalized") == 2
+
+
+def test_progress_is_said_only_past_a_moment(capsys):
+    import time
+
+    from shovel.daemon.cli.progress import saying
+
+    with saying("shovel x", "quick work", after=0.5):
+        pass
+    assert capsys.readouterr().err == ""
+    with saying("shovel x", "slow work", after=0.05):
+        time.sleep(0.3)
+    err = capsys.readouterr().err
+    assert "shovel x: slow work ..." in err and "slow work: done in" in err
+
+
+def test_study_progress_off_a_terminal_is_a_line_now_and_then():
+    import io
+
+    from shovel.daemon.cli.study import _ProgressLines
+
+    out = io.StringIO()
+    p = _ProgressLines(out, every=3600.0)
+    for k in range(1, 11):
+        p(k, 10, {})
+    lines = out.getvalue().splitlines()
+    assert lines == [lines[0]] and lines[0].startswith("shovel study: 10/10 runs")
+    out = io.StringIO()
+    p = _ProgressLines(out, every=0.0)
+    p(1, 3, {})
+    p(2, 3, {})
+    assert len(out.getvalue().splitlines()) == 2
+
+
+@slow
+@pytest.mark.parametrize("command", [["sim", "narrow-passage", "--max-steps", "3"],
+                                     ["ident", "--axis", "z"]])
+def test_plot_without_an_ending_is_named_as_written(desk, command):
+    r = shovel(desk, *command, "--plot", "noext", "--json")
+    assert r.returncode in (0, 3) and "Traceback" not in r.stderr, r.stderr
+    assert (desk / "noext.png").is_file() and not (desk / "noext").exists()
+    js = json.loads(r.stdout)
+    if "plot" in js:
+        assert js["plot"] == "noext.png"
