@@ -321,3 +321,31 @@ def test_plot_without_an_ending_is_named_as_written(desk, command):
     js = json.loads(r.stdout)
     if "plot" in js:
         assert js["plot"] == "noext.png"
+
+
+@slow
+def test_goal_mistakes_against_a_running_daemon(tmp_path):
+    """A wrong --rig is said at once, naming the rig there; a --wait that times out says
+    the rig keeps going (and it does)."""
+    import time
+
+    from shovel.daemon.spawn import DaemonProcess
+
+    with DaemonProcess(tmp_path / "logs", args=["--sim-start", "1", "16"]) as d:
+        ep = d.endpoint
+        r = shovel(tmp_path, "goal", "2", "44", "--connect", ep, "--rig", "wrong")
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert "no rig named 'wrong'" in r.stderr and "rt100" in r.stderr
+        assert "within" not in r.stderr           # it did not wait for a timeout
+        r = shovel(tmp_path, "goal", "2", "44", "--connect", ep, "--wait", "--timeout", "0.5")
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert "not_arrived" in last and "keeps moving" in last and "cmd hold" in last
+        with d.client() as c:   # and it does keep going: arrives with nobody waiting
+            deadline = time.monotonic() + 60
+            seen = []
+            c.subscribe("state", lambda s: seen.append(s))
+            while time.monotonic() < deadline and not any(
+                    (s.get("goal") or {}).get("status") == "arrived" for s in seen[-5:]):
+                time.sleep(0.2)
+            assert any((s.get("goal") or {}).get("status") == "arrived" for s in seen)
