@@ -40,10 +40,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_summary(args: argparse.Namespace) -> int:
+    from shovel.daemon.cli.progress import saying
     from shovel.daemon.jsonio import dumps
     from shovel.daemon.logview import load, summary_text
 
-    summaries = [load(_log_file(f))[1] for f in args.files]
+    summaries = []
+    for f in args.files:
+        file = _log_file(f)
+        with saying("shovel log", f"reading {file}", after=3.0):
+            summaries.append(load(file)[1])
     if args.json:
         print(dumps(summaries[0] if len(summaries) == 1 else summaries))
     else:

@@ -73,11 +73,14 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidConfig(f"--edge-spacing places points along box edges in a 3D field; "
                             f"{field.name} is {field.dim}D")
     limits = _turning_args(args, space)
+    from shovel.daemon.cli.progress import saying
+
     try:
-        result = plan(field, start=args.start, goal=args.goal, margin=args.margin,
-                      radius=args.radius, turn=args.turn, axis_limits=limits,
-                      keep_unpruned=bool(args.plot) and space.keep_unpruned,
-                      edge_spacing=args.edge_spacing)
+        with saying("shovel plan", f"planning {field.name} ({field.n} obstacles)", after=3.0):
+            result = plan(field, start=args.start, goal=args.goal, margin=args.margin,
+                          radius=args.radius, turn=args.turn, axis_limits=limits,
+                          keep_unpruned=bool(args.plot) and space.keep_unpruned,
+                          edge_spacing=args.edge_spacing)
     except PlanningError as e:
         # a picture of why (e.g. fig. 4.7, the start inside a block) when asked for one
         if args.plot and not isinstance(e, InvalidField):
@@ -85,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         raise
     picture = None
     if args.plot:
-        picture = _plot(result, field, space, args.plot)
+        with saying("shovel plan", f"drawing {args.plot}", after=3.0):
+            picture = _plot(result, field, space, args.plot)
     samples = None if args.sample is None else sample_route(result.segments, args.sample,
                                                             field.dim)
     if args.json:
