@@ -169,8 +169,8 @@ class Daemon:
             self.driver = make_driver(self.cfg, self.driver_kind, **options)
         step_cfg = rig_for_driver(self.cfg, self.driver)
         if step_cfg.step != self.cfg.step:
-            self._startup.say(f"the {self.driver.kind} driver runs the loop at {step_cfg.step:g} s "
-                 f"([rig] step {self.cfg.step:g} s)")
+            self._startup.say(f"the {self.driver.kind} driver runs the loop at "
+                              f"{step_cfg.step:g} s ([rig] step {self.cfg.step:g} s)")
             self.cfg = step_cfg
         if self.controller is None:
             self.controller = make_controller(self.cfg)
@@ -245,11 +245,11 @@ class Daemon:
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
             say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
-                 + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
+                + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
             cap = self.s.bus.max_sessions_per_user
             say(f"bus limits: {self.bus.limits.line()}, "
-                 + (f"{cap} per user" if cap else "no cap per user")
-                 + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
+                + (f"{cap} per user" if cap else "no cap per user")
+                + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
             rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
