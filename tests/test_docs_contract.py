@@ -142,3 +142,33 @@ def test_the_units_table_matches_the_default_rig():
     assert sh.units == "deg" and z.units == "mm"
     assert round(sh.to_units(sh.counts_min)) == -90 and round(sh.to_units(sh.counts_max)) == 90
     assert round(z.to_units(z.counts_min)) == -53 and round(z.to_units(z.counts_max)) == 895
+
+
+def test_plot_titles_say_units_scale_and_the_printed_edge_counts(monkeypatch, tmp_path):
+    """The pictures agree with the printed summary (issue 19): the 3D title's edge count is
+    the one `shovel plan` prints, a 2D turning plot says whether its axes are to scale,
+    and the route is in the legend."""
+    from shovel.planning.coarse import plot as plot2d
+    from shovel.planning.coarse import plot3d
+    from shovel.planning.coarse.field import load_field
+
+    figs = []
+    monkeypatch.setattr(plot2d, "save", lambda fig, out, dpi=None: figs.append(fig) or out)
+    p = plan(load_field("narrow-passage"), radius=1.0, keep_unpruned=True)
+    plot2d.plot_plan(p, tmp_path / "t.png", units=("shoulder [deg]", "z [mm]"))
+    title = figs[-1]._suptitle.get_text()
+    assert "x: shoulder [deg], y: z [mm]" in title and "not to scale" in title
+    labels = [t.get_text() for t in figs[-1].axes[1].get_legend().get_texts()]
+    assert any(t.startswith("route") for t in labels)
+    square = parse_field({"bounds": [0, 0, 10, 10], "obstacles": [
+        {"min": [4, 2], "max": [6, 8]}], "start": [1, 5], "goal": [9, 5]})
+    p = plan(square, radius=0.5, keep_unpruned=True)
+    plot2d.plot_plan(p, tmp_path / "s.png")
+    assert "not to scale" not in figs[-1]._suptitle.get_text()
+    assert all(ax.get_aspect() == 1.0 for ax in figs[-1].axes)
+
+    seen = {}
+    monkeypatch.setattr(plot3d, "plot_field_3d", lambda *a, **kw: seen.update(kw))
+    p3 = plan(load_field("truck-3d"), edge_spacing=float("inf"))
+    plot3d.plot_plan_3d(p3, tmp_path / "3d.png")
+    assert f"{p3.edges} edges, {p3.edges_pruned} pruned" in seen["title"]
