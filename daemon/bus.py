@@ -46,11 +46,15 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
-from shovel.config.errors import BusError, ListenFailed, NoDaemon
+from shovel.config.errors import BusError, ListenFailed, NameTaken, NoDaemon
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: the queryables of the daemon, one worker each
 REQUEST_KINDS = ("goal", "field", "cmd", "sim")
+#: how long a rig waits for a token under its own name to go before it refuses to start
+#: (:meth:`DaemonBus.check_name`): past Zenoh's link lease (``transport/link/tx/lease``,
+#: 10 s), after which a session cut off without closing is gone
+NAME_WAIT = 11.0
 #: largest request payload decoded (a hostile request is refused before parsing); the
 #: default of ``[limits] max_request_bytes``
 MAX_REQUEST_BYTES = 256 * 1024
@@ -173,6 +177,15 @@ def _zenoh_reason(e: Exception) -> str:
     if m:
         text = m.group(1)
     return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text).strip()
+
+
+def _endpoints(cfg, which: str) -> list[str]:
+    """The ``listen`` or ``connect`` endpoints of a Zenoh config (a list, or per mode)."""
+    eps = json.loads(cfg.get_json(f"{which}/endpoints"))
+    if isinstance(eps, dict):
+        mode = json.loads(cfg.get_json("mode")) or "peer"
+        eps = eps.get(mode, [])
+    return list(eps or [])
 
 
 _LISTEN_HINTS = {98: "another process holds it (another `shovel run`?)",
@@ -385,7 +398,7 @@ class DaemonBus:
         self.limits = limits   # without a Zenoh file; with one, the file's (after open())
         self.session_cap = SessionCap(max_sessions_per_user, on_session_refused) \
             if max_sessions_per_user > 0 else None
-        self.listen, self.connect, self.mode = list(listen), list(connect), mode
+        self.listen, self.connect, self.mode = list(listen or []), list(connect or []), mode
         self.kinds = tuple(kinds)
         self.queue_size = queue_size
         self.max_request_bytes = max_request_bytes
@@ -418,6 +431,7 @@ class DaemonBus:
                            f"{f' of {self.zenoh_file}' if self.zenoh_file else ''}) is "
                            f"below [limits] max_request_bytes + {MESSAGE_HEADROOM} = {need}: "
                            f"requests that size would be dropped unanswered")
+        self.check_name()   # NameTaken if another rig is alive under this name
         self._session = open_config(cfg, self.listen, self.connect, self.zenoh_file)
         s = self._session
         self._running = True
@@ -445,6 +459,51 @@ class DaemonBus:
         t = threading.Thread(target=self._publish_states, name="bus-state", daemon=True)
         t.start()
         self._threads.append(t)
+
+    def check_name(self, timeout: float = 1.0, wait: float | None = None) -> bool:
+        """Before the rig's own session opens: is another rig alive under this name where
+        it connects (a fleet's router)? :class:`~shovel.config.errors.NameTaken` if it
+        still is after ``wait`` seconds (default :data:`NAME_WAIT`: longer than Zenoh's
+        link lease, so that this rig's own previous session, cut off without closing, has
+        timed out by then). Asked by a short client session with the rig's own endpoints
+        and credentials (a peer behind a router does not see the other peers' tokens; a
+        client does). False if nothing could be asked (no connect endpoint, the router not
+        up: the rig starts, and Zenoh connects it when the router is there)."""
+        import time
+
+        import zenoh
+
+        cfg = zenoh_config(None, self.connect, "client", self.zenoh_file, self.limits)
+        if not _endpoints(cfg, "connect"):
+            return False
+        cfg.insert_json5("mode", json.dumps("client"))
+        cfg.insert_json5("listen/endpoints", "[]")
+        cfg.insert_json5("connect/timeout_ms", "0")
+        try:
+            s = zenoh.open(cfg)
+        except Exception:
+            return False
+        deadline = time.monotonic() + (NAME_WAIT if wait is None else wait)
+        try:
+            while True:
+                try:
+                    taken = any(r.ok is not None for r in
+                                s.liveliness().get(self.keys.alive, timeout=timeout))
+                except Exception:
+                    return False
+                if not taken:
+                    return True
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.5)
+        finally:
+            try:
+                s.close()
+            except Exception:
+                pass
+        where = ", ".join(_endpoints(cfg, "connect"))
+        raise NameTaken(f"another rig is alive as {self.keys.rig!r} at {where} "
+                        f"({self.keys.alive}): give this one another --rig name")
 
     # -- publications (called from the loop) -------------------------------------------
     def publish_state(self, payload: bytes) -> bool:
@@ -622,6 +681,36 @@ class BusClient:
             except ValueError:
                 pass
         return self.session.declare_subscriber(getattr(self.keys, kind), on_sample)
+
+    # -- every rig (a fleet behind a router: shovel watch --all) ---------------------------
+    def subscribe_all(self, kind: str, callback: Callable[[str, dict], None]):
+        """Call ``callback(rig, decoded JSON)`` for each sample on ``shovel/*/kind``."""
+        from shovel.daemon.fleet import rig_of
+
+        def on_sample(sample) -> None:
+            rig = rig_of(str(sample.key_expr))
+            if rig is None:
+                return
+            try:
+                callback(rig, json.loads(sample.payload.to_bytes()))
+            except ValueError:
+                pass
+        return self.session.declare_subscriber(f"shovel/*/{kind}", on_sample)
+
+    def watch_alive(self, on_alive: Callable[[str], None], on_gone: Callable[[str], None]):
+        """Follow every rig's liveliness token ``shovel/*/alive``: ``on_alive(rig)`` for
+        each one there now and each that appears, ``on_gone(rig)`` when one goes."""
+        import zenoh
+
+        from shovel.daemon.fleet import rig_of
+
+        def on_token(sample) -> None:
+            rig = rig_of(str(sample.key_expr))
+            if rig is None:
+                return
+            (on_gone if sample.kind == zenoh.SampleKind.DELETE else on_alive)(rig)
+        return self.session.liveliness().declare_subscriber("shovel/*/alive", on_token,
+                                                            history=True)
 
     def close(self) -> None:
         try:
