@@ -123,6 +123,11 @@ CASES = [
     (["study", "weights", "--config", "nope.toml"], "invalid_config", False),
     (["study", "all", "--replot", "--out", "empty"], "missing_results", False),
     (["study", "all", "--out", "bad.json"], "output_error", True),
+    # router (a fleet's), watch --all
+    (["router", "--zenoh-config", "nope.json5"], "bus_error", False),
+    (["router", "--listen", "bogus"], "bus_error", True),
+    (["router", "--max-sessions", "x"], None, False),
+    (["watch", "--all", "--connect", NOBODY], "no_daemon", False),
     # run (cheap ones: refused before anything starts)
     (["run", "--config", "nope.toml"], "invalid_config", False),
     (["run", "--rig", "a b"], "invalid_config", False),
@@ -161,8 +166,8 @@ def test_a_mistake_is_one_line_and_exit_2(desk, argv, code):
 
 @pytest.mark.parametrize("argv, code", [
     pytest.param(a, c, marks=() if fast else slow, id=_id((a, c, fast)))
-    for a, c, fast in CASES if c is not None and c != "fit_failed" and a[0] != "run"
-    and a[0] != "watch" and a[:2] != ["log", "recover"]])
+    for a, c, fast in CASES if c is not None and c != "fit_failed"
+    and a[0] not in ("run", "watch", "router") and a[:2] != ["log", "recover"]])
 def test_with_json_a_mistake_is_one_json_object(desk, argv, code):
     r = shovel(desk, *argv, "--json")
     assert "Traceback" not in r.stdout + r.stderr
