@@ -1,4 +1,4 @@
-"""The Zenoh side of the daemon and of its clients (keys of DESIGN.md, rig ``R``).
+"""The Zenoh side of the daemon and of its clients (keys of docs/reference.md, rig ``R``).
 
 =====================  ================  ==============================================
 key                    kind              payload
@@ -42,6 +42,7 @@ import queue
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
@@ -139,6 +140,11 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
     """
     import zenoh
 
+    for what, endpoints in (("listen", listen), ("connect", connect)):
+        for ep in endpoints or ():
+            if not isinstance(ep, str) or not _ENDPOINT.fullmatch(ep):
+                raise BusError(f"{what} endpoint {ep!r} is not PROTOCOL/ADDRESS "
+                               f"(e.g. tcp/127.0.0.1:7447)")
     try:
         if file is not None:
             cfg = zenoh.Config.from_file(str(file))
@@ -154,9 +160,23 @@ def zenoh_config(listen: Sequence[str] | None = (), connect: Sequence[str] | Non
         if file is None or connect:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect or [])))
     except Exception as e:  # zenoh raises ZError for a malformed file, endpoint or mode
-        raise BusError(f"invalid Zenoh configuration{f' {file}' if file else ''}: {e}") \
-            from None
+        raise BusError(f"invalid Zenoh configuration{f' {file}' if file else ''}: "
+                       f"{_zenoh_reason(e)}") from None
     return cfg
+
+
+#: a Zenoh endpoint's shape, ``PROTOCOL/ADDRESS[?metadata][#config]`` (its own check
+#: follows; this one is for a one-line message naming the endpoint)
+_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")
+
+
+def _zenoh_reason(e: Exception) -> str:
+    """Zenoh's error text without its Rust source locations and debug wrapping."""
+    text = str(e)
+    m = re.search(r'msg: "(.*?)"', text)
+    if m:
+        text = m.group(1)
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text).strip()
 
 
 def _endpoints(cfg, which: str) -> list[str]:
@@ -208,7 +228,7 @@ def open_config(cfg, listen: Sequence[str] | None = (), connect: Sequence[str] |
         if failed is not None:
             raise failed from None
         where = ", ".join(list(listen or []) + list(connect or [])) or (file or "no endpoint")
-        raise BusError(f"cannot open a Zenoh session on {where}: {e}") from None
+        raise BusError(f"cannot open a Zenoh session on {where}: {_zenoh_reason(e)}") from None
 
 
 # -- sessions per user ---------------------------------------------------------------------
@@ -623,14 +643,31 @@ class BusClient:
 
         payload = request if isinstance(request, bytes) else dumps(request).encode()
         key = getattr(self.keys, kind)
+        t0 = time.monotonic()
         for reply in self.session.get(key, payload=payload, timeout=timeout):
             if reply.ok is not None:
                 try:
                     return json.loads(reply.ok.payload.to_bytes())
                 except ValueError:
                     return {"accepted": False, "reason": "undecodable reply"}
-        raise NoDaemon(f"no daemon answered on {key} at {', '.join(self.connect)} within "
-                       f"{timeout:g} s (is `shovel run` running with this --rig and endpoint?)")
+        where = ", ".join(self.connect) or "the configured endpoints"
+        if time.monotonic() - t0 < 0.9 * timeout:  # no queryable at all: a wrong --rig
+            rigs = self.rigs()
+            there = (f"the rig(s) there: {', '.join(rigs)}" if rigs else
+                     "no rig announces itself there")
+            raise NoDaemon(f"nothing serves {key} at {where}: no rig named "
+                           f"{self.keys.rig!r} ({there}; choose one with --rig)")
+        raise NoDaemon(f"no daemon answered on {key} at {where} within {timeout:g} s (is "
+                       f"`shovel run` running with this --rig and endpoint?)")
+
+    def rigs(self, timeout: float = 1.0) -> list[str]:
+        """The names of the rigs whose liveliness token (``shovel/R/alive``) is visible."""
+        try:
+            replies = self.session.liveliness().get("shovel/*/alive", timeout=timeout)
+            keys = [str(r.ok.key_expr) for r in replies if r.ok is not None]
+        except Exception:  # a hint for a message only
+            return []
+        return sorted({k.split("/")[1] for k in keys if k.count("/") == 2})
 
     def alive(self, timeout: float = 2.0) -> bool:
         replies = self.session.liveliness().get(self.keys.alive, timeout=timeout)
