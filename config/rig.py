@@ -4,8 +4,8 @@
 reads every table strictly with :func:`~shovel.config.validate.read_table`: the rig's
 own here (``[rig]``, ``[plane]``, ``[axes.NAME]``, ``[models]``, ``[field]``,
 ``[limits]``), the components' in :mod:`shovel.config.settings` (``[driver]`` and its
-back ends, ``[daemon]``, ``[log]``, ``[bus]``, ``[mpc]``, ``[ident]``). A key or a table
-that names nothing is refused with its name and the allowed ones.
+back ends, ``[daemon]``, ``[log]``, ``[bus]``, ``[viz]``, ``[mpc]``, ``[ident]``). A key or
+a table that names nothing is refused with its name and the allowed ones.
 Paths in the file are resolved relative to the file's folder, except ``[field] path``,
 which (as in DESIGN.md) is relative to the project folder that holds ``config/``.
 """
@@ -26,6 +26,7 @@ from shovel.config.settings import (
     IdentSettings,
     LogConfig,
     MPCConfig,
+    VizConfig,
     ident_table,
 )
 from shovel.config.validate import (
@@ -150,6 +151,7 @@ class RigConfig:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     log: LogConfig = field(default_factory=LogConfig)
     bus: BusConfig = field(default_factory=BusConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)
     ident: IdentSettings = field(default_factory=IdentSettings)
 
@@ -157,7 +159,8 @@ class RigConfig:
 #: the tables of a rig file, each read by its settings class
 TABLES = {"rig": RigTable, "plane": PlaneTable, "axes": None, "models": ModelsTable,
           "field": FieldTable, "limits": Limits, "driver": DriverConfig,
-          "daemon": DaemonConfig, "log": LogConfig, "bus": BusConfig, "mpc": MPCConfig,
+          "daemon": DaemonConfig, "log": LogConfig, "bus": BusConfig, "viz": VizConfig,
+          "mpc": MPCConfig,
           "ident": None}
 
 
@@ -195,7 +198,7 @@ def parse_config(data: dict, path: Path) -> RigConfig:
                      axes=axes, models_path=(path.parent / t["models"].path).resolve(),
                      field_path=None if fp is None else _project_path(path, fp),
                      limits=t["limits"], driver=t["driver"], daemon=t["daemon"],
-                     log=t["log"], bus=t["bus"], mpc=t["mpc"],
+                     log=t["log"], bus=t["bus"], viz=t["viz"], mpc=t["mpc"],
                      ident=ident_table(data.get("ident", {}), f"{where}: [ident]",
                                        tuple(axes)))
 

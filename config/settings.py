@@ -20,6 +20,7 @@ table                      class                    read by
 ``[daemon]``               :class:`DaemonConfig`    daemon/daemon.py, daemon/cli/ident.py
 ``[log]``                  :class:`LogConfig`       daemon/daemon.py (the MCAP logger)
 ``[bus]``                  :class:`BusConfig`       daemon/daemon.py (Zenoh)
+``[viz]``                  :class:`VizConfig`       daemon/viz.py (the Foxglove live view)
 ``[mpc]``                  :class:`MPCConfig`       planning/control/controller.py, mpc.py
 ``[ident]``                :class:`IdentSettings`   ident/ (via ``ident_settings``)
 ``[ident.AXIS]``           :class:`AxisGains`       ident/experiment.py (the controller C)
@@ -499,6 +500,49 @@ class BusConfig:
     max_sessions_per_user: int = setting(8, integer, lo=0)
     """sessions one user may hold at once (by client certificate with mutual TLS, else by
     client address), enforced by the daemon over any Zenoh file; 0 = no cap; 8"""
+
+
+#: the Foxglove app's own default connection (``ws://127.0.0.1:8765``)
+VIZ_DEFAULT = "127.0.0.1:8765"
+
+
+def viz_listen(v: Any, what: str, *, error: type[InvalidConfig] = InvalidConfig
+               ) -> tuple[str, int] | None:
+    """A Foxglove listen address: ``"HOST:PORT"`` (``[::1]:PORT`` for IPv6) as
+    ``(host, port)``, or ``0`` / ``"0"`` / ``"off"`` for no server (None). The host must
+    be an IP address (no name to resolve); port 1 .. 65535."""
+    import ipaddress
+
+    if v == 0 and not isinstance(v, bool) or v in ("0", "off"):
+        return None
+    s = text(v, what, empty=False, error=error)
+    host, sep, port = s.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    try:
+        ipaddress.ip_address(host)
+        p = int(port)
+    except ValueError:
+        p = -1
+    if not sep or not 1 <= p <= 65535:
+        raise error(f"{what} must be HOST:PORT with an IP address and a port 1..65535 "
+                    f"(e.g. {VIZ_DEFAULT}), or 0 for no server; got {short_repr(v)}")
+    return host, p
+
+
+@dataclass(frozen=True, kw_only=True)
+class VizConfig:
+    """``[viz]``: the Foxglove live view (daemon/viz.py, docs/foxglove.md). The server
+    only publishes (no client may send it anything), but whoever reaches it sees the rig:
+    it listens on loopback unless ``listen`` names another address."""
+
+    listen: tuple[str, int] | None = setting(("127.0.0.1", 8765), viz_listen)
+    """HOST:PORT of the Foxglove WebSocket server, or 0 for none; 127.0.0.1:8765
+    (``shovel run --foxglove`` wins)"""
+    scene_rate: float = setting(10.0, number, lo=0.5, hi=100.0, unit="Hz")
+    """Hz, how often the live scene (bucket, prediction, references) is re-drawn; 10"""
+    backlog: int = setting(256, integer, lo=16, hi=1 << 16)
+    """messages queued per client before its oldest is dropped (a slow client loses
+    samples, never slows the daemon); 256"""
 
 
 # -- [mpc] -----------------------------------------------------------------------------

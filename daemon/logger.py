@@ -12,6 +12,9 @@ The writer thread owns the file:
 * JSON messages with JSON Schemas (``jsonschema`` / ``json`` encodings), so Foxglove
   opens the file directly, on the topics ``/state``, ``/command``, ``/goal``, ``/plan``,
   ``/fault``, ``/timing`` (docs/daemon.md) plus ``/log`` for the logger's own events;
+  and topics of other schemas handed in already encoded (``schemas=``: the scene's
+  ``foxglove.SceneUpdate`` in protobuf, daemon/viz.py), the same schema and bytes the
+  live Foxglove server sends, so a recorded run opens as the same scene;
 * small chunks, closed and flushed to the operating system at least every
   ``flush_interval`` seconds, so a killed process loses at most that, plus the writer's
   lag (:attr:`McapLogger.lag`: how long the oldest queued record has waited; the daemon
@@ -143,12 +146,28 @@ SCHEMAS: dict[str, dict] = {
 TOPICS = tuple(SCHEMAS)
 #: the loop's and the logger's own topics; any other (a request's: ``/goal``, ``/plan``, ...)
 #: may fill at most :data:`REQUEST_SHARE` of the queue, so requests never crowd out a cycle
-LOOP_TOPICS = frozenset({"/state", "/command", "/timing", "/fault", "/log"})
+LOOP_TOPICS = frozenset({"/state", "/command", "/timing", "/fault", "/log",
+                         "/scene", "/scene/live"})
 REQUEST_SHARE = 0.5
 #: bytes of a refused request quoted in its digest
 HEAD_BYTES = 64
 #: longest reason kept in a refusal's record (the validators' reasons are far shorter)
 MAX_REASON = 400
+
+
+
+@dataclass(frozen=True)
+class ForeignSchema:
+    """A topic's schema that is not one of :data:`SCHEMAS` (its messages come encoded):
+    the MCAP schema record's ``name``, ``encoding`` and ``data``, and the channel's
+    ``message_encoding`` (e.g. ``foxglove.SceneUpdate``, ``protobuf``, a
+    FileDescriptorSet, ``protobuf``)."""
+
+    name: str
+    encoding: str
+    data: bytes
+    message_encoding: str
+
 
 _STOP = object()
 _FLUSH = object()
@@ -248,6 +267,9 @@ class McapLogger:
         five times that (at least one).
     drain_timeout
         Seconds :meth:`close` spends writing what is still queued; the rest is counted.
+    schemas
+        Topics beyond :data:`SCHEMAS`, each with its :class:`ForeignSchema`; their
+        messages are given to :meth:`log` as encoded bytes.
     """
 
     def __init__(self, log_dir: str | Path, rig: str = "rt100", *,
@@ -256,7 +278,8 @@ class McapLogger:
                  rotate_bytes: int = 512 * 1024 * 1024, compression: str = "zstd",
                  metadata: dict[str, str] | None = None, max_lag: float = 1.0,
                  refused_per_s: float = 2.0, drain_timeout: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 schemas: dict[str, ForeignSchema] | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.rig = rig
         self.queue_bytes = int(queue_bytes)
@@ -269,6 +292,7 @@ class McapLogger:
         self.max_lag = float(max_lag)
         self.drain_timeout = float(drain_timeout)
         self.clock = clock
+        self.foreign = dict(schemas or {})
         self.stats = LoggerStats()
         self.paths: list[Path] = []
         self.error: BaseException | None = None
@@ -300,7 +324,7 @@ class McapLogger:
         ``message`` is a JSON-able object (encoded here, on the caller's thread) or
         already-encoded JSON.
         """
-        if topic not in SCHEMAS:
+        if topic not in SCHEMAS and topic not in self.foreign:
             raise KeyError(f"unknown log topic {topic!r}")
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
         if isinstance(message, bytes):
@@ -488,6 +512,11 @@ class McapLogger:
                 data=json.dumps(schema).encode())
             self._channels[topic] = self._writer.register_channel(
                 topic=topic, message_encoding="json", schema_id=sid)
+        for topic, fs in self.foreign.items():
+            sid = self._writer.register_schema(name=fs.name, encoding=fs.encoding,
+                                               data=fs.data)
+            self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding=fs.message_encoding, schema_id=sid)
         meta = {"rig": self.rig, "pid": str(os.getpid()), "part": str(len(self.paths)),
                 **{k: str(v) for k, v in self.metadata.items()}}
         self._writer.add_metadata("shovel", meta)
@@ -737,6 +766,7 @@ def _read(path: Path, topics: set[str] | None, status: dict | None) -> Iterator[
     except OSError as e:
         raise LogUnreadable(f"{path}: cannot open ({e.strerror})") from None
     channels: dict[int, str] = {}
+    binary: dict[int, str] = {}     # channel -> its message encoding, if not JSON
     try:
         reader = StreamReader(fh, skip_magic=False)
         records = reader.records
@@ -753,13 +783,18 @@ def _read(path: Path, topics: set[str] | None, status: dict | None) -> Iterator[
                 break
             if isinstance(rec, Channel):
                 channels[rec.id] = rec.topic
+                if rec.message_encoding != "json":
+                    binary[rec.id] = rec.message_encoding
             elif isinstance(rec, Message):
                 topic = channels.get(rec.channel_id, "?")
                 if topics is None or topic in topics:
-                    try:
-                        data = json.loads(rec.data)
-                    except ValueError:
-                        data = {"_undecodable": len(rec.data)}
+                    if rec.channel_id in binary:  # the scene (protobuf): not JSON
+                        data = {"_encoding": binary[rec.channel_id], "bytes": len(rec.data)}
+                    else:
+                        try:
+                            data = json.loads(rec.data)
+                        except ValueError:
+                            data = {"_undecodable": len(rec.data)}
                     yield LogMessage(topic, rec.log_time, data)
             elif isinstance(rec, Footer) and status is not None:
                 status["finalized"] = True

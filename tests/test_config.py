@@ -37,7 +37,7 @@ def rig(**tables):
 #: every table of the rig file (the axes' and the ident gains' by one of their names)
 EVERY_TABLE = ["rig", "plane", "axes.z", "models", "field", "limits", "driver",
                "driver.loopback", "driver.serial", "driver.can", "driver.can.channels.z",
-               "daemon", "log", "bus", "mpc", "ident", "ident.shoulder"]
+               "daemon", "log", "bus", "viz", "mpc", "ident", "ident.shoulder"]
 
 
 def test_every_table_is_in_the_list():
