@@ -24,7 +24,7 @@ import numpy as np
 
 from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
 from shovel.config.rig import RigConfig
-from shovel.config.settings import BusConfig, DaemonConfig, LogConfig
+from shovel.config.settings import BusConfig, DaemonConfig, LogConfig, VizConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, TransportLimits, decode_json
 from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
 from shovel.daemon.jobs import entry_field, parse_job_request, rig_for_driver
@@ -52,13 +52,20 @@ class DaemonSettings:
     max_obstacles: int
     bus: BusConfig = BusConfig()
     fault_injection: bool = False   # serve shovel/R/sim (loopback rig, tests)
+    viz: VizConfig = VizConfig()    # the Foxglove view (listen None: no server)
 
     @classmethod
     def from_config(cls, cfg: RigConfig, rig: str | None = None,
                     listen: list[str] | None = None, log_dir: str | None = None,
                     zenoh_file: str | None = None,
-                    fault_injection: bool = False) -> DaemonSettings:
-        """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``) with these overrides."""
+                    fault_injection: bool = False,
+                    foxglove: str | None = None) -> DaemonSettings:
+        """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``, ``[viz]``) with these
+        overrides (``foxglove``: HOST:PORT or 0, read as ``[viz] listen``)."""
+        from shovel.config.validate import read_table
+
+        viz = cfg.viz if foxglove is None else \
+            read_table(VizConfig, {"listen": foxglove}, "--foxglove", base=cfg.viz)
         bus = cfg.bus
         default_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or cfg.log.dir
         zfile = zenoh_file or bus.zenoh_config
@@ -71,7 +78,7 @@ class DaemonSettings:
         return cls(rig=rig or cfg.name, listen=listen_eps, connect=list(bus.connect),
                    log_dir=Path(log_dir or default_dir), zenoh_file=zfile, daemon=cfg.daemon,
                    log=cfg.log, max_obstacles=cfg.limits.max_obstacles, bus=bus,
-                   fault_injection=fault_injection)
+                   fault_injection=fault_injection, viz=viz)
 
     def transport_limits(self) -> TransportLimits:
         """The Zenoh limits of the built-in configuration, from ``[bus]``."""
@@ -109,6 +116,7 @@ class Daemon:
         self.bus: DaemonBus | None = None
         self.planner: PlannerProcess | None = None
         self.loop: ControlLoop | None = None
+        self.viz = None
         self.field = None
         self._goal_ids = itertools.count(1)
         self._travel = plane_travel(cfg)
@@ -157,6 +165,11 @@ class Daemon:
         self.field = self._load_field()
         d, lg = self.s.daemon, self.s.log
         lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
+        from shovel.daemon.viz import Viz, scene_schemas
+
+        v = self.s.viz
+        self.viz = Viz(v.listen, scene_rate=v.scene_rate, backlog=v.backlog,
+                       name=f"shovel {self.s.rig}")
         self.logger = McapLogger(
             self.s.log_dir, self.s.rig, queue_bytes=int(lg.queue_mb * 1024 * 1024),
             chunk_size=int(lg.chunk_kb * 1024), flush_interval=lg.flush_interval,
@@ -164,7 +177,9 @@ class Daemon:
             max_lag=lg.max_lag, refused_per_s=lg.refused_per_s,
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
-                      "driver": self.driver.kind})
+                      "driver": self.driver.kind},
+            schemas=scene_schemas(), tap=self.viz.tap)
+        self.viz.log = self.logger.log
         # fault injection (shovel/R/sim) exists only when asked for, on a rig that has it
         if self.s.fault_injection and not self.driver.injectable:
             raise InvalidConfig(f"--allow-fault-injection: the {self.driver.kind} driver "
@@ -219,6 +234,13 @@ class Daemon:
                 failed = True
                 self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
                 raise
+            try:
+                self.viz.start()
+            except ShovelError as e:
+                failed = True
+                self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
+                raise
+            self.viz.set_field(self.field)
             self.planner.start()  # (no goal reaches it before the loop runs)
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
@@ -228,6 +250,7 @@ class Daemon:
             _say(f"bus limits: {self.bus.limits.line()}, "
                  + (f"{cap} per user" if cap else "no cap per user")
                  + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
+            _say(self.viz.line())
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
             rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
@@ -289,7 +312,8 @@ class Daemon:
 
     def _shutdown(self) -> None:
         for step in (lambda: self.driver.stop(), lambda: self.driver.close(),
-                     lambda: self.bus.close(), lambda: self.planner.close(),
+                     lambda: self.bus.close(), lambda: self.viz.close(),
+                     lambda: self.planner.close(),
                      lambda: self.logger.close()):
             try:
                 step()
@@ -385,6 +409,7 @@ class Daemon:
         self.logger.log("/plan", {"id": goal_id, **plan_json, "planning_ms": planning_ms,
                                   "field": field.to_json(),
                                   "start": np.asarray(start).tolist()})
+        self.viz.set_plan(plan_json, field, req.target.tolist())
         reply = {"accepted": True, "id": goal_id, "planning_ms": planning_ms,
                  "reason": f"planned: {len(plan.waypoints)} waypoints, length "
                            f"{plan.length:.6g}, from "
@@ -416,6 +441,8 @@ class Daemon:
             self._log_goal({"id": None, "event": "field", **reply})
             return reply
         v = self.loop.request("set_field", field=field)
+        if v.accepted:
+            self.viz.set_field(field)
         self._log_goal({"id": None, "event": "field", "accepted": v.accepted,
                         "reason": v.reason, "field": field.to_json()})
         return self._verdict(v, field=field.name)

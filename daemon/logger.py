@@ -270,6 +270,10 @@ class McapLogger:
     schemas
         Topics beyond :data:`SCHEMAS`, each with its :class:`ForeignSchema`; their
         messages are given to :meth:`log` as encoded bytes.
+    tap
+        ``(topic, bytes, log_time_ns) -> None``, told of every record :meth:`log` is
+        given, on the caller's thread, before the queue (the Foxglove view,
+        daemon/viz.py); it must not block.
     """
 
     def __init__(self, log_dir: str | Path, rig: str = "rt100", *,
@@ -279,7 +283,8 @@ class McapLogger:
                  metadata: dict[str, str] | None = None, max_lag: float = 1.0,
                  refused_per_s: float = 2.0, drain_timeout: float = 5.0,
                  clock: Callable[[], float] = time.monotonic,
-                 schemas: dict[str, ForeignSchema] | None = None) -> None:
+                 schemas: dict[str, ForeignSchema] | None = None,
+                 tap: Callable[[str, bytes, int], None] | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.rig = rig
         self.queue_bytes = int(queue_bytes)
@@ -293,6 +298,7 @@ class McapLogger:
         self.drain_timeout = float(drain_timeout)
         self.clock = clock
         self.foreign = dict(schemas or {})
+        self.tap = tap
         self.stats = LoggerStats()
         self.paths: list[Path] = []
         self.error: BaseException | None = None
@@ -369,6 +375,8 @@ class McapLogger:
         return self.log(topic, rec)
 
     def _put(self, topic: str, t: int, data: bytes) -> bool:
+        if self.tap is not None:
+            self.tap(topic, data, t)
         n = len(data)
         request = topic not in LOOP_TOPICS
         with self._cond:

@@ -284,6 +284,7 @@ class ControlLoop:
         self._zero = {a: 0.0 for a in self.axes}
         self._last_step = None
         self._prev_tail = {"publish": 0.0, "log": 0.0, "compute": 0.0}
+        self._started: float | None = None   # when start() went idle (the state's since_start)
 
     # -- other threads' side ----------------------------------------------------------
     def request(self, kind: str, timeout: float = 2.0, **args: Any) -> Any:
@@ -322,6 +323,7 @@ class ControlLoop:
         self.controller.reset(counts)
         self._hold_at(self._measured_plane())
         t = self.clock()
+        self._started = t
         self.lifecycle.homed = self.driver.homed
         self.lifecycle.ready(t)
         if self.notifier is not None:
@@ -577,16 +579,36 @@ class ControlLoop:
             reference = np.asarray(step.reference, dtype=float).tolist()
         # a message cannot carry its own send time: publish/log/compute are the last cycle's
         timing = dict(timing, lateness=_ms(lateness), **self._prev_tail)
+        predicted = getattr(step, "predicted", None)
+        goal = self._goal_state(t)
         return {"t": t, "cycle": self.cycle, "mode": self.lifecycle.mode.value,
                 "plane": self.plane.tolist(), "axes": dict(self.counts),
                 "reference": reference, "inputs": inputs, "timing": timing,
                 "overruns": sch.overruns if sch else 0, "missed": sch.missed if sch else 0,
                 "status": getattr(step, "status", self.lifecycle.action.value),
-                "goal": dict(self.goal) if self.goal is not None else None,
+                "goal": goal,
+                "predicted": [] if predicted is None else np.asarray(predicted).tolist(),
+                "since_start": t - self._started if self._started is not None else 0.0,
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,
                 "faults": self.faults, "fault": self.lifecycle.fault_kind,
                 "homed": self.lifecycle.homed, "job": self.job_state,
                 "log_lag_ms": _ms(self.log_lag()) if self.log_lag is not None else None}
+
+    def _goal_state(self, t: float) -> dict | None:
+        """The goal as the state shows it: with ``elapsed`` (s since it was accepted) and
+        ``remaining`` (the route length still to go: to the end of the current leg, then
+        along the later legs; :meth:`ProgressWatch.remaining`)."""
+        if self.goal is None:
+            return None
+        g = dict(self.goal)
+        if "started" in g:
+            g["elapsed"] = t - g["started"]
+        if self.progress.route is not None and g.get("status") != "arrived":
+            g["remaining"] = self.progress.remaining(
+                self.plane, int(getattr(self._last_step, "leg", 0) or 0))
+        elif g.get("status") == "arrived":
+            g["remaining"] = 0.0
+        return g
 
     def healthy(self) -> bool:
         if self._overrun_streak >= self.max_overrun_streak:

@@ -141,7 +141,7 @@ def start_goal(loop: ControlLoop, t: float, goal_id: int, plan: Any, target: Any
     loop.controller.set_plan(plan)
     loop.progress.start(plan.waypoints, t)
     loop.goal = {"id": goal_id, "target": [float(x) for x in target], "status": "moving",
-                 "length": float(plan.length)}
+                 "length": float(plan.length), "started": t}
     return v
 
 

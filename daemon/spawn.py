@@ -60,11 +60,16 @@ def watch_parent_from_env() -> bool:
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
     """``tcp/127.0.0.1:PORT`` with a port that was free a moment ago."""
+    return f"tcp/{free_address(host)}"
+
+
+def free_address(host: str = "127.0.0.1") -> str:
+    """``127.0.0.1:PORT`` with a port that was free a moment ago."""
     s = socket.socket()
     s.bind((host, 0))
     port = s.getsockname()[1]
     s.close()
-    return f"tcp/{host}:{port}"
+    return f"{host}:{port}"
 
 
 class DaemonProcess:
@@ -87,13 +92,17 @@ class DaemonProcess:
         More ``shovel run`` options (e.g. ``["--sim-start", "1", "16"]``).
     fault_injection
         Run with ``--allow-fault-injection`` (the ``shovel/R/sim`` queryable of tests).
+    foxglove
+        ``--foxglove``: the Foxglove server's HOST:PORT, ``"0"`` for none; default a free
+        loopback port (so daemons side by side never contend for 8765).
     """
 
     def __init__(self, log_dir: str | Path, *, config: str | Path | None = None,
                  rig: str = "rt100", driver: str | None = None, endpoint: str | None = None,
                  env: dict[str, str] | None = None, zenoh_config: str | Path | None = None,
                  client_config: str | Path | None = None,
-                 args: list[str] | None = None, fault_injection: bool = False) -> None:
+                 args: list[str] | None = None, fault_injection: bool = False,
+                 foxglove: str | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.config = config
         self.rig = rig
@@ -103,12 +112,13 @@ class DaemonProcess:
         self.zenoh_config = zenoh_config
         self.client_config = client_config
         self.args = list(args or []) + (["--allow-fault-injection"] if fault_injection else [])
+        self.foxglove = foxglove or free_address()
         self.proc: subprocess.Popen | None = None
         self.stderr_path = self.log_dir / "daemon-stderr.txt"
 
     def command(self) -> list[str]:
         cmd = [sys.executable, "-m", "shovel.daemon", "run", "--log-dir", str(self.log_dir),
-               "--listen", self.endpoint, "--rig", self.rig]
+               "--listen", self.endpoint, "--rig", self.rig, "--foxglove", self.foxglove]
         if self.config is not None:
             cmd += ["--config", str(self.config)]
         if self.driver is not None:

@@ -31,6 +31,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="loopback driver only: serve shovel/R/sim, the fault injection of "
                         "tests (disconnect, stale, jump, stuck, solver); off by default, "
                         "anyone who may send a goal could use it (docs/security.md)")
+    p.add_argument("--foxglove", metavar="ADDR",
+                   help="the Foxglove WebSocket server's HOST:PORT, or 0 for none (default: "
+                        "[viz] listen, 127.0.0.1:8765; docs/foxglove.md)")
     p.set_defaults(func=run)
 
 
@@ -45,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     settings = DaemonSettings.from_config(cfg, rig=args.rig, listen=args.listen,
                                           log_dir=args.log_dir, zenoh_file=args.zenoh_config,
-                                          fault_injection=args.allow_fault_injection)
+                                          fault_injection=args.allow_fault_injection,
+                                          foxglove=args.foxglove)
     if args.sim_start is not None and not all(math.isfinite(v) for v in args.sim_start):
         raise InvalidConfig("--sim-start needs finite numbers")
     watch_parent_from_env()   # started by DaemonProcess: stop when its process is gone
