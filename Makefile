@@ -10,6 +10,9 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# the Foxglove WebSocket client of tests/test_foxglove.py (@foxglove/ws-protocol, npm)
+FOXJS  := tests/foxglove_client
+NPMSTAMP := $(FOXJS)/node_modules/.installed
 
 .PHONY: venv demo test test-fast lint bench clean
 
@@ -19,7 +22,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test,bench]'
 	touch $(STAMP)
 
-venv: $(STAMP)
+$(NPMSTAMP): $(FOXJS)/package.json $(FOXJS)/package-lock.json
+	npm ci --prefix $(FOXJS) --no-audit --no-fund --loglevel=error
+	touch $(NPMSTAMP)
+
+venv: $(STAMP) $(NPMSTAMP)
 
 demo: $(STAMP)
 	$(BIN)/python -m shovel.daemon.cli.demo
@@ -27,11 +34,11 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP)
+test: $(STAMP) $(NPMSTAMP)
 	$(BIN)/ruff check .
 	$(BIN)/pytest -q
 
-test-fast: $(STAMP)
+test-fast: $(STAMP) $(NPMSTAMP)
 	$(BIN)/ruff check .
 	SHOVEL_FUZZ_EXAMPLES=40 $(BIN)/pytest -q -m "not slow"
 
@@ -39,4 +46,4 @@ bench: $(STAMP)
 	$(BIN)/python bench/planner.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) out .pytest_cache $(FOXJS)/node_modules

@@ -587,6 +587,7 @@ class ControlLoop:
                 "overruns": sch.overruns if sch else 0, "missed": sch.missed if sch else 0,
                 "status": getattr(step, "status", self.lifecycle.action.value),
                 "goal": goal,
+                "field": {"name": self.field.name} if self.field is not None else None,
                 "predicted": [] if predicted is None else np.asarray(predicted).tolist(),
                 "since_start": t - self._started if self._started is not None else 0.0,
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,

@@ -12,7 +12,8 @@ from shovel.daemon.cli.clientargs import add_client_options, client
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "watch", help="live view of the daemon: mode, positions, errors, timing, overruns",
+        "watch", help="live view of the daemon: field, goal and distance to go, mode, "
+                      "faults, positions, timing",
         description="Follow shovel/RIG/state. On a terminal the screen is redrawn a few "
                     "times a second until Ctrl-C; otherwise (or with --count) one block is "
                     "printed per shown state.")
@@ -30,25 +31,53 @@ def _num(v, fmt: str = "{:+.3f}") -> str:
     return "-" if v is None else fmt.format(v)
 
 
+def _duration(s) -> str:
+    """``1:02:03`` / ``2:03`` / ``4.2 s`` (seconds, or "-")."""
+    if not isinstance(s, (int, float)) or s != s or s < 0:
+        return "-"
+    if s < 60:
+        return f"{s:.1f} s"
+    m, sec = divmod(int(s), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
+def _field(f) -> str:
+    """The active field as the state names it: its name, and its version and digest when
+    the state carries them."""
+    if isinstance(f, str):
+        return f
+    if not isinstance(f, dict) or not f.get("name"):
+        return "-"
+    extra = [f"v{f['version']}" if f.get("version") is not None else "",
+             str(f["digest"])[:12] if f.get("digest") else ""]
+    return " ".join([str(f["name"])] + [e for e in extra if e])
+
+
 def render(s: dict, rig: str) -> str:
-    """The one-screen text of one state message."""
+    """The one-screen text of one state message: the active field, the goal (distance
+    still to go along the route, time since it was accepted), the mode and the faults,
+    the time since the daemon started; then positions, counts, inputs and timing."""
     lines = [f"shovel {rig}   mode {s.get('mode', '?'):8s} cycle {s.get('cycle', '?')}   "
-             f"t {_num(s.get('t'), '{:.2f}')} s   status {s.get('status', '-')}"]
+             f"up {_duration(s.get('since_start'))}   status {s.get('status', '-')}",
+             f"field      {_field(s.get('field'))}"]
     g = s.get("goal")
     if g:
         tgt = ", ".join(f"{v:.2f}" for v in g.get("target", []))
         lines.append(f"goal {g.get('id')} {g.get('status')}  target ({tgt})  "
-                     f"route length {_num(g.get('length'), '{:.2f}')}")
+                     f"to go {_num(g.get('remaining'), '{:.2f}')} of "
+                     f"{_num(g.get('length'), '{:.2f}')}  since {_duration(g.get('elapsed'))}")
     else:
-        lines.append("goal  none")
+        lines.append("goal       none")
+    fault = s.get("fault")
+    lines.append(f"faults {s.get('faults', 0)}" + (f"   FAULT: {fault}" if fault else "")
+                 + ("   not homed" if s.get("homed") is False else ""))
     plane = s.get("plane") or []
     ref = s.get("reference") or []
     ref0 = ref[0] if ref else None
     lines.append("plane      " + "  ".join(f"{v:10.3f}" for v in plane))
     if ref0:
         lines.append("reference  " + "  ".join(f"{v:10.3f}" for v in ref0))
-        lines.append("error      " + "  ".join(f"{p - r:+10.3f}" for p, r in
-                                               zip(plane, ref0, strict=False)))
     if s.get("hold") and s.get("mode") in ("idle", "arrived"):
         lines.append("holding at " + "  ".join(f"{v:10.3f}" for v in s["hold"]))
     axes = s.get("axes") or {}
@@ -59,9 +88,7 @@ def render(s: dict, rig: str) -> str:
     order = ("lateness", "read", "estimate", "reference", "solve", "write", "publish", "log",
              "compute")
     lines.append("timing ms  " + "  ".join(f"{k} {tm[k]:.3f}" for k in order if k in tm))
-    lines.append(f"overruns {s.get('overruns', 0)}   missed {s.get('missed', 0)}   "
-                 f"faults {s.get('faults', 0)}"
-                 + (f"   FAULT: {s['fault']}" if s.get("fault") else ""))
+    lines.append(f"overruns {s.get('overruns', 0)}   missed {s.get('missed', 0)}")
     return "\n".join(lines)
 
 
