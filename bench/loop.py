@@ -1,4 +1,5 @@
-"""The daemon's loop timing on the loopback rig: idle machine, then a CPU hog on the other core.
+"""The daemon's loop timing on the loopback rig: idle machine, then a CPU hog on the other core,
+each with the Foxglove server off and with it on and a client connected.
 
 Runs ``shovel run`` (loopback driver, the default rig) in a subprocess for ``--seconds``
 per condition with goals going back and forth through the narrow-passage field, then
@@ -6,6 +7,11 @@ reads the run's MCAP ``/timing`` topic and prints, per condition: wake-up latene
 p50/p99/max, cycle compute p50/p99/max, the solve time, overruns and missed slots.
 The peer measured in the same run is a bare Python loop sleeping to the same absolute
 deadlines with no work (what the interpreter and kernel give at best).
+
+"Foxglove on" runs the daemon's Foxglove server (daemon/viz.py) with a client connected
+the whole time (@foxglove/ws-protocol's, tests/foxglove_client; ``make venv`` installs
+it) that subscribes to every topic and decodes every message; "off" is ``--foxglove 0``
+(the scene is still built and logged). The rows side by side are the cost to the loop.
 
 Targets at 0.03 s: lateness p99 < 1 ms, compute p99 < 3 ms, zero overruns.
 
@@ -108,8 +114,27 @@ class GoalDriver(threading.Thread):
                 time.sleep(0.05)
 
 
+CLIENT = Path(__file__).resolve().parent.parent / "tests" / "foxglove_client"
+TOPICS = ("/state", "/command", "/timing", "/fault", "/goal", "/plan", "/log", "/scene",
+          "/scene/live")
+
+
+def foxglove_client(url: str, seconds: float) -> subprocess.Popen:
+    """The Foxglove client subscribed to every topic for ``seconds`` (quiet: it decodes
+    each message and prints only the counts when it stops)."""
+    spec = {"subscribe": {t: 10**9 for t in TOPICS}, "quiet": True}
+    return subprocess.Popen(["node", str(CLIENT / "client.js"), url, json.dumps(spec),
+                             str(seconds)], stdout=subprocess.PIPE, text=True)
+
+
+def client_counts(proc: subprocess.Popen) -> dict:
+    out, _ = proc.communicate(timeout=30)
+    last = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    return last[-1].get("got", {}) if last else {}
+
+
 def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int | None,
-                  tmp: Path) -> dict:
+                  tmp: Path, foxglove: bool = False) -> dict:
     cfg_path = bench_config(tmp, loop_cpu)
     cfg = load_config(cfg_path)
     log_dir = tmp / name
@@ -118,14 +143,20 @@ def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int 
         hog = subprocess.Popen([sys.executable, "-c", HOG % hog_cpu])
     try:
         field = json.loads(Path(cfg.field_path).read_text())
-        d = DaemonProcess(log_dir, config=cfg_path,
+        d = DaemonProcess(log_dir, config=cfg_path, foxglove=None if foxglove else "0",
                           args=["--sim-start", *map(str, field["start"])]).start()
+        client = foxglove_client(f"ws://{d.foxglove}", seconds + 2) if foxglove else None
         try:
             driver = GoalDriver(d, goal_points(cfg), time.monotonic() + seconds)
             driver.start()
             driver.join(seconds + 30)
         finally:
             d.terminate()
+        received = client_counts(client) if client is not None else {}
+        if client is not None:
+            print(f"    {name}: the Foxglove client received "
+                  f"{sum(received.values())} messages: "
+                  + ", ".join(f"{t} {n}" for t, n in received.items()), file=sys.stderr)
         peer = peer_loop(min(seconds, 60.0), cfg.step, loop_cpu)
     finally:
         if hog is not None:
@@ -159,6 +190,7 @@ def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int 
             "overruns": timing[-1]["overruns"] if timing else None,
             "missed": timing[-1]["missed"] if timing else None,
             "goals": (driver.accepted, driver.arrived, driver.rejected), "peer": peer,
+            "received": sum(received.values()),
             "realtime": rt.split("real-time: ", 1)[-1]}
 
 
@@ -193,6 +225,8 @@ def main() -> int:
                     help="duration per condition (default 300)")
     ap.add_argument("--loop-cpu", type=int, default=0,
                     help="CPU for the loop thread (the hog takes another; default 0)")
+    ap.add_argument("--no-hog", action="store_true",
+                    help="only the idle machine (Foxglove off and on)")
     args = ap.parse_args()
     ncpu = os.cpu_count() or 1
     hog_cpu = (args.loop_cpu + 1) % ncpu if ncpu > 1 else 0
@@ -200,9 +234,11 @@ def main() -> int:
           f"{args.seconds:g} s per condition; loop thread on CPU {args.loop_cpu}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="shovel-bench-") as tmp:
-        for name, hog in (("idle", None), (f"hog on CPU {hog_cpu}", hog_cpu)):
-            r = run_condition(name.replace(" ", "-"), args.seconds, hog, args.loop_cpu,
-                              Path(tmp))
+        loads = [("idle", None)] + ([] if args.no_hog else [(f"hog on CPU {hog_cpu}", hog_cpu)])
+        for (load, hog), fox in [(lh, f) for lh in loads for f in (False, True)]:
+            name = f"{load}, Foxglove {'on + client' if fox else 'off'}"
+            r = run_condition(name.replace(" ", "-").replace(",", "").replace("+", ""),
+                              args.seconds, hog, args.loop_cpu, Path(tmp), foxglove=fox)
             r["name"] = name
             rows.append(r)
             print(f"  {name}: done ({r['cycles']} cycles; real-time: {r['realtime']})",
@@ -210,13 +246,15 @@ def main() -> int:
     print()
     print("| condition | cycles | lateness p50 / p99 / max (ms) | compute p50 / p99 / max (ms) "
           "| solve p50 / p99 / max (ms) | publish p99 (ms) | overruns | missed | goals "
-          "accepted / arrived | peer: bare sleep loop lateness p50 / p99 / max (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "accepted / arrived | Foxglove messages received "
+          "| peer: bare sleep loop lateness p50 / p99 / max (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         f = "{:.3f} / {:.3f} / {:.3f}"
         print(f"| {r['name']} | {r['cycles']} | {f.format(*r['lateness'])} | "
               f"{f.format(*r['compute'])} | {f.format(*r['solve'])} | {r['publish'][1]:.3f} | "
               f"{r['overruns']} | {r['missed']} | {r['goals'][0]} / {r['goals'][1]} | "
+              f"{r['received'] if 'Foxglove on' in r['name'] else '-'} | "
               f"{f.format(*r['peer'])} |")
     ok = all(r["lateness"][1] < 1.0 and r["compute"][1] < 3.0 and r["overruns"] == 0
              for r in rows)

@@ -177,9 +177,13 @@ class Viz:
     def line(self) -> str:
         if self._server is None:
             return "no Foxglove server (the scene is logged)"
+        import ipaddress
+
         host = self.listen[0]
         shown = f"[{host}]" if ":" in host else host
-        return f"Foxglove on ws://{shown}:{self.port}"
+        beyond = "" if ipaddress.ip_address(host).is_loopback else \
+            " (WARNING: beyond loopback, no authentication: whoever reaches it sees the rig)"
+        return f"Foxglove on ws://{shown}:{self.port}{beyond}"
 
     def _open_server(self, host: str, port: int) -> None:
         import foxglove

@@ -30,6 +30,7 @@ from shovel.daemon.viz import QUEUE, Viz, scene_schemas
 from shovel.planning.coarse.field import load_field
 
 CLIENT = Path(__file__).parent / "foxglove_client"
+LAYOUT = Path(__file__).parent.parent / "config" / "foxglove" / "shovel-layout.json"
 SHOVEL = [sys.executable, "-m", "shovel.daemon"]
 FIELD = load_field("narrow-passage")
 
@@ -156,6 +157,54 @@ def test_the_hand_off_never_blocks_and_counts_what_it_drops():
     v.tap("/scene", b"x", 0)              # the scene's own records are not served twice
     v.tap("/state", b"{}", 0)
     assert v._state == b"{}" and v._wake.is_set() and len(v._q) == QUEUE
+
+
+# -- the layout ---------------------------------------------------------------------------
+
+def _leaves(node) -> list[str]:
+    return [node] if isinstance(node, str) else _leaves(node["first"]) + _leaves(node["second"])
+
+
+def _plot_paths() -> list[str]:
+    cfg = json.loads(LAYOUT.read_text())["configById"]
+    return [p["value"] for k, c in cfg.items() if k.startswith(("Plot!", "StateTransitions!"))
+            for p in c["paths"]]
+
+
+def resolve(path: str, messages: dict[str, list[dict]]):
+    """A Foxglove message path (``/topic.field[0][1].sub``) in the newest message of its
+    topic that has it: the value, or None."""
+    import re
+
+    topic, _, rest = path.partition(".")
+    steps = re.findall(r"([A-Za-z_]\w*)|\[(-?\d+)\]", rest)
+    for m in reversed(messages.get(topic, [])):
+        v = m
+        for name, index in steps:
+            try:
+                v = v[name] if name else v[int(index)]
+            except (KeyError, IndexError, TypeError):
+                v = None
+                break
+        if v is not None:
+            return v
+    return None
+
+
+def test_the_layout_opens_the_scene_and_the_plots_on_topics_the_daemon_serves():
+    from shovel.daemon.viz import JSON_TOPICS
+
+    layout = json.loads(LAYOUT.read_text())
+    cfg = layout["configById"]
+    assert sorted(_leaves(layout["layout"])) == sorted(cfg)
+    three = [c for k, c in cfg.items() if k.startswith("3D!")]
+    assert len(three) == 1 and three[0]["followTf"] == scene.FRAME
+    assert {t for t, v in three[0]["topics"].items() if v["visible"]} == \
+        {scene.STATIC_TOPIC, scene.LIVE_TOPIC}
+    paths = _plot_paths()
+    assert {p.split(".")[0] for p in paths} <= set(JSON_TOPICS)
+    for want in ("/state.plane[0]", "/state.reference[0][0]", "/timing.phases.solve"):
+        assert want in paths
 
 
 # -- shovel watch ---------------------------------------------------------------------------
@@ -312,6 +361,19 @@ def test_a_foxglove_client_sees_the_rig_live_and_the_log_replays_the_same_scene(
     b = planned_in["bounds"]
     assert {(p.x, p.y) for p in final["bounds"].lines[0].points} == \
         {(b[0], b[1]), (b[2], b[1]), (b[2], b[3]), (b[0], b[3])}
+    # every plot of the shipped layout finds a number in the recorded run
+    full = read_log(path)
+    by: dict[str, list[dict]] = {}
+    for m in full.messages:
+        by.setdefault(m.topic, []).append(m.data)
+    for p in _plot_paths():
+        v = resolve(p, by)
+        if p == "/state.plane[2]":          # 3D fields only
+            assert v is None
+        elif p == "/state.mode":
+            assert v in ("idle", "moving", "arrived")
+        else:
+            assert isinstance(v, (int, float)), (p, v)
     # the live scene follows the logged positions: the bucket is where a state put it
     lives = logged[scene.LIVE_TOPIC]
     assert len(lives) > 10

@@ -3,8 +3,9 @@
 //
 //   node client.js URL SPEC [TIMEOUT_S]
 //
-// SPEC is JSON: {"subscribe": {"/scene": 2, "/state": 3}, "holdMs": 0}: subscribe to each
-// listed topic once it is advertised and wait for that many messages on it. Each message
+// SPEC is JSON: {"subscribe": {"/scene": 2, "/state": 3}, "holdMs": 0, "quiet": false}:
+// subscribe to each listed topic once it is advertised and wait for that many messages on
+// it ("quiet": decode them but print only the counts at the end: bench/loop.py). Each message
 // is decoded with the schema its channel advertised (json: JSON.parse; protobuf: the
 // FileDescriptorSet of the advertisement, through protobufjs). One JSON line per event on
 // stdout: {"event": "serverInfo" | "advertise" | "message" | "done" | "timeout" | "error"}.
@@ -94,7 +95,7 @@ client.on("message", ({ subscriptionId, data, timestamp }) => {
     return;
   }
   got[sub.topic] += 1;
-  if (got[sub.topic] <= want[sub.topic]) {
+  if (got[sub.topic] <= want[sub.topic] && !spec.quiet) {
     out({ event: "message", topic: sub.topic, logTime: Number(timestamp), message });
   }
   if (Object.keys(want).every((t) => got[t] >= want[t])) {
