@@ -272,6 +272,10 @@ def _read_scene(path: Path) -> dict[str, list]:
     return out
 
 
+def plan_length(reply: dict) -> float:
+    return float(reply["plan"]["length"])
+
+
 def _wait_until(pred, timeout: float = 20.0, what: str = "") -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -308,7 +312,23 @@ def test_a_foxglove_client_sees_the_rig_live_and_the_log_replays_the_same_scene(
             c.subscribe("state", states.append)
             _wait_until(lambda: any(s.get("mode") == "arrived" for s in states), 60,
                         "arrival")
+            watch = subprocess.run(SHOVEL + ["watch", "--once", "--connect", d.endpoint],
+                                   capture_output=True, text=True, timeout=30)
     assert d.proc.returncode == 0, d.stderr()[-2000:]
+    # the state says how far the route still goes and since when the goal runs; watch shows it
+    goal_states = [s for s in states if s["goal"] and s["goal"]["id"] == reply["id"]]
+    moving = [s["goal"] for s in goal_states if s["goal"]["status"] == "moving"]
+    assert len(moving) > 10
+    left = np.array([g["remaining"] for g in moving])
+    assert left[0] > left[-1] > 0 and np.all(np.diff(left) < 0.5)
+    assert left[0] <= plan_length(reply) + 1e-6
+    assert np.all(np.diff([g["elapsed"] for g in moving]) > 0)
+    assert [s["goal"]["remaining"] for s in goal_states if s["goal"]["status"] == "arrived"][0] == 0
+    ups = [s["since_start"] for s in goal_states]
+    assert 0 < ups[0] < ups[-1] < 120                      # the daemon's, not the machine's
+    assert watch.returncode == 0, watch.stderr
+    assert "field      narrow-passage" in watch.stdout and "to go 0.00 of" in watch.stdout
+    assert "error" not in watch.stdout
 
     # the advertisements: the log's JSON topics with their schemas, the scene in Foxglove's
     ads = {e["topic"]: e for e in events if e["event"] == "advertise"}
