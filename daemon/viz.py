@@ -233,8 +233,13 @@ class Viz:
                 self._drain()
                 self._static_scene()
                 self._live_scene()
-            except Exception:  # a bug here must not end the view, nor touch the loop
+            except Exception as e:  # a bug here must not end the view, nor touch the loop
                 self.errors += 1
+                if self.log is not None and self.errors in (1, 10, 100, 1000):
+                    self.log("/log", json.dumps(
+                        {"event": "viz_error", "errors": self.errors,
+                         "error": f"{type(e).__name__}: {e}"[:400]}).encode(),
+                        time.time_ns())
 
     def _drain(self) -> None:
         q = self._q
