@@ -443,3 +443,22 @@ def test_a_taken_foxglove_port_is_one_line_and_exit_2(tmp_path):
     bad = subprocess.run(SHOVEL + ["run", "--foxglove", "example.com:80", "--log-dir",
                                    str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--foxglove listen must be HOST:PORT" in bad.stderr
+
+
+def test_an_error_on_the_viz_thread_is_logged_and_the_thread_goes_on():
+    logged: list[tuple[str, bytes]] = []
+    v = Viz(None, log=lambda topic, data, t: logged.append((topic, data)) or True,
+            scene_rate=100.0)
+    v.start()
+    try:
+        v.tap("/state", b"not json", 0)
+        _wait_until(lambda: v.errors >= 1, 5, "the error")
+        v.tap("/state", json.dumps({"plane": [1.0, 2.0], "reference": [],
+                                    "predicted": []}).encode(), 0)
+        _wait_until(lambda: any(t == scene.LIVE_TOPIC for t, _ in logged), 5,
+                    "a live scene after the error")
+    finally:
+        v.close()
+    events = [json.loads(d) for t, d in logged if t == "/log"]
+    assert events[0]["event"] == "viz_error" and events[0]["errors"] == 1
+    assert "JSONDecodeError" in events[0]["error"]
