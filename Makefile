@@ -1,4 +1,5 @@
-# Two commands on a fresh machine with Python 3.11 and make:
+# Two commands on a fresh machine with Python 3.11, make and Node 20 + npm (npm installs the
+# Foxglove client of tests/test_foxglove.py from tests/foxglove_client/package-lock.json):
 #   make demo        the main job on the embedded default (the loopback rig)
 #   make test        ruff + the whole test suite (what CI runs, .ci/run)
 # and, while editing:
