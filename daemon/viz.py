@@ -16,11 +16,13 @@ a recorded run opens in Foxglove as the same scene.
 
 It must not disturb the loop. The loop thread's part is what the logger already asked of
 it plus one append to a bounded queue per record (:meth:`Viz.tap`, called by the logger's
-``log``) and, once a cycle, setting an event — the hand-off of the bus's state publisher
-(daemon/bus.py). Everything else (decoding the state, building and encoding the scene,
-the sockets) runs on the ``viz`` thread and the SDK's own threads. A client that reads
-too slowly loses its oldest messages (``[viz] backlog``), never the daemon's time; a full
-hand-off queue drops its oldest record and counts it (:attr:`Viz.dropped`). The server
+``log``): the hand-off of the bus's state publisher (daemon/bus.py), without even its
+event — the viz thread takes the cycle's records in a batch every :data:`DRAIN` s, and
+only an event record (a fault, a goal, a plan) wakes it at once. Everything else
+(decoding the state, building and encoding the scene, the sockets) runs on the ``viz``
+thread and the SDK's own threads. A client that reads too slowly loses its oldest
+messages (``[viz] backlog``), never the daemon's time; a full hand-off queue drops its
+oldest record and counts it (:attr:`Viz.dropped`). The server
 only publishes: no capability that lets a client send anything is advertised.
 """
 
@@ -40,8 +42,12 @@ from shovel.daemon.logger import SCHEMAS, ForeignSchema
 #: the log's JSON topics served live, as the log has them
 JSON_TOPICS = ("/state", "/command", "/timing", "/fault", "/goal", "/plan", "/log")
 _SERVED = frozenset(JSON_TOPICS)
+_CYCLE = frozenset({"/state", "/command", "/timing"})
 #: what the hand-off queue holds before its oldest record is dropped
 QUEUE = 4096
+#: seconds between the viz thread's passes over the cycle records (they are sent in a
+#: batch: fewer wake-ups, fewer hand-overs of the interpreter lock the loop needs)
+DRAIN = 0.05
 
 
 def scene_schemas() -> dict[str, ForeignSchema]:
@@ -123,10 +129,10 @@ class Viz:
     # -- the loop's side (and the logger's) --------------------------------------------
     def tap(self, topic: str, data: bytes, t_ns: int) -> None:
         """A record the logger was given: kept for the server (the newest ``QUEUE``);
-        never blocks. A state wakes the thread (once a cycle)."""
+        never blocks. The cycle's records wait for the thread's next pass (every
+        :data:`DRAIN` s); an event (a fault, a goal, a plan) wakes it at once."""
         if topic == "/state":
             self._state = data
-            self._wake.set()
             if self._server is None:
                 return
         elif self._server is None or topic not in _SERVED:
@@ -135,7 +141,7 @@ class Viz:
         if len(q) == QUEUE:
             self.dropped += 1
         q.append((topic, data, t_ns))
-        if topic not in ("/command", "/timing"):
+        if topic not in _CYCLE:
             self._wake.set()
 
     # -- the request threads' side -----------------------------------------------------
@@ -227,7 +233,7 @@ class Viz:
     # -- the viz thread ----------------------------------------------------------------
     def _run(self) -> None:
         while self._running:
-            self._wake.wait(0.5)
+            self._wake.wait(DRAIN)
             self._wake.clear()
             try:
                 self._drain()

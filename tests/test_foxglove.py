@@ -154,9 +154,12 @@ def test_the_hand_off_never_blocks_and_counts_what_it_drops():
         v.tap("/timing", b"{}", k)
     assert v.dropped == 7 and len(v._q) == QUEUE
     assert v._q[0][2] == 7                # the oldest went
+    assert not v._wake.is_set()           # cycle records wait for the next pass
     v.tap("/scene", b"x", 0)              # the scene's own records are not served twice
     v.tap("/state", b"{}", 0)
-    assert v._state == b"{}" and v._wake.is_set() and len(v._q) == QUEUE
+    assert v._state == b"{}" and not v._wake.is_set() and len(v._q) == QUEUE
+    v.tap("/fault", b"{}", 0)             # an event wakes the thread at once
+    assert v._wake.is_set() and v._q[-1][0] == "/fault" and v.dropped == 9
 
 
 # -- the layout ---------------------------------------------------------------------------
