@@ -1,10 +1,10 @@
 """``shovel run``: the daemon put together — driver, controller, loop, bus, log, systemd.
 
 Start-up order matters for real-time scheduling: the helper threads (MCAP writer, Zenoh's
-runtime and the request workers) and the planner process are started first, at the
-normal policy; then the main thread — the loop — takes SCHED_FIFO, memory locking and
-its CPU (threads created later would inherit the policy); then the driver is opened and
-read, and only then does systemd hear ``READY=1``. SIGTERM and SIGINT end the loop after
+runtime and the request workers, the Foxglove server and its viz thread) and the
+planner process are started first, at the normal policy; then the main thread — the
+loop — takes SCHED_FIFO, memory locking and its CPU (threads created later would inherit
+the policy); then the driver is opened and read, and only then does systemd hear ``READY=1``. SIGTERM and SIGINT end the loop after
 the current cycle; the outputs are zeroed, ``STOPPING=1`` is sent and the MCAP file is
 finalized.
 """
@@ -33,6 +33,7 @@ from shovel.daemon.logger import McapLogger
 from shovel.daemon.loop import ControlLoop
 from shovel.daemon.realtime import apply_realtime
 from shovel.daemon.sdnotify import Notifier
+from shovel.daemon.viz import Viz, scene_schemas
 from shovel.planning.coarse.space import space_of
 
 
@@ -116,7 +117,7 @@ class Daemon:
         self.bus: DaemonBus | None = None
         self.planner: PlannerProcess | None = None
         self.loop: ControlLoop | None = None
-        self.viz = None
+        self.viz: Viz | None = None
         self.field = None
         self._goal_ids = itertools.count(1)
         self._travel = plane_travel(cfg)
@@ -165,8 +166,6 @@ class Daemon:
         self.field = self._load_field()
         d, lg = self.s.daemon, self.s.log
         lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
-        from shovel.daemon.viz import Viz, scene_schemas
-
         v = self.s.viz
         self.viz = Viz(v.listen, scene_rate=v.scene_rate, backlog=v.backlog,
                        name=f"shovel {self.s.rig}")
