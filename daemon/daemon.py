@@ -4,9 +4,9 @@ Start-up order matters for real-time scheduling: the helper threads (MCAP writer
 runtime and the request workers, the Foxglove server and its viz thread) and the
 planner process are started first, at the normal policy; then the main thread — the
 loop — takes SCHED_FIFO, memory locking and its CPU (threads created later would inherit
-the policy); then the driver is opened and read, and only then does systemd hear ``READY=1``. SIGTERM and SIGINT end the loop after
-the current cycle; the outputs are zeroed, ``STOPPING=1`` is sent and the MCAP file is
-finalized.
+the policy); then the driver is opened and read, and only then does systemd hear
+``READY=1``. SIGTERM and SIGINT end the loop after the current cycle; the outputs are
+zeroed, ``STOPPING=1`` is sent and the MCAP file is finalized.
 """
 
 from __future__ import annotations
