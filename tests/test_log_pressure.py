@@ -58,12 +58,13 @@ def test_rate_limit_is_a_token_bucket():
 
 def test_refused_requests_are_digests_at_a_bounded_rate(tmp_path):
     payload = refused_goal_payload()
-    log = McapLogger(tmp_path, refused_per_s=2.0)
+    request = json.loads(payload)   # once: 100 decodes took > 1 s under load, and the
+    log = McapLogger(tmp_path, refused_per_s=2.0)    # bucket grew tokens meanwhile
     log.start()
     for i in range(100):
         log.log_request("/goal", {"id": i, "event": "rejected", "accepted": False,
                                   "error": "invalid_goal", "reason": "unknown key 'pad'" * 100,
-                                  "request": json.loads(payload)}, payload)
+                                  "request": request}, payload)
     log.log_request("/goal", {"id": 100, "event": "accepted", "accepted": True,
                               "request": {"target": [1, 2]}}, b'{"target": [1, 2]}')
     log.close()
