@@ -317,6 +317,11 @@ def test_a_foxglove_client_sees_the_rig_live_and_the_log_replays_the_same_scene(
                         "arrival")
             watch = subprocess.run(SHOVEL + ["watch", "--once", "--connect", d.endpoint],
                                    capture_output=True, text=True, timeout=30)
+            # a new field: the scene is drawn again, the old field and route gone
+            other = json.loads((Path(__file__).parent.parent / "config" / "fields" /
+                                "one-block.json").read_text())
+            assert c.query("field", other, timeout=20)["accepted"]
+            time.sleep(0.5)
     assert d.proc.returncode == 0, d.stderr()[-2000:]
     # the state says how far the route still goes and since when the goal runs; watch shows it
     goal_states = [s for s in states if s["goal"] and s["goal"]["id"] == reply["id"]]
@@ -368,12 +373,16 @@ def test_a_foxglove_client_sees_the_rig_live_and_the_log_replays_the_same_scene(
     path = d.log_paths()[0]
     logged = _read_scene(path)
     static = logged[scene.STATIC_TOPIC]
-    assert len(static) >= 2
+    assert len(static) == 3                # the start, the plan, the new field
     log = read_log(path, {"/plan", "/state"})
     plans = [m.data for m in log.messages if m.topic == "/plan"]
     assert len(plans) == 1
     planned_in = plans[0]["field"]
-    final = {e.id: e for e in static[-1].entities}
+    last = {e.id: e for e in static[-1].entities}       # the field request's
+    assert set(last) == {"bounds", "obstacles"}          # no route on the new field
+    box = last["obstacles"].cubes
+    assert len(box) == 1 and (box[0].pose.position.x, box[0].pose.position.y) == (4, 27)
+    final = {e.id: e for e in static[-2].entities}       # the plan's
     got = sorted([c.pose.position.x - c.size.x / 2, c.pose.position.y - c.size.y / 2,
                   c.pose.position.x + c.size.x / 2, c.pose.position.y + c.size.y / 2]
                  for c in final["obstacles"].cubes)
@@ -465,3 +474,25 @@ def test_an_error_on_the_viz_thread_is_logged_and_the_thread_goes_on():
     events = [json.loads(d) for t, d in logged if t == "/log"]
     assert events[0]["event"] == "viz_error" and events[0]["errors"] == 1
     assert "JSONDecodeError" in events[0]["error"]
+
+
+def test_the_scene_is_logged_again_on_each_new_field_and_plan():
+    logged: list[tuple[str, bytes]] = []
+    v = Viz(None, log=lambda topic, data, t: logged.append((topic, data)) or True)
+    v.start()
+    try:
+        v.set_field(FIELD)
+        _wait_until(lambda: len(logged) == 1, 5, "the first scene")
+        plan = {"waypoints": [[1, 16], [5, 24], [2, 44]], "length": 30.0, "segments": []}
+        v.set_plan(plan, FIELD, [2, 44])
+        _wait_until(lambda: len(logged) == 2, 5, "the plan's scene")
+        v.set_field(load_field("one-block"))
+        _wait_until(lambda: len(logged) == 3, 5, "the new field's scene")
+        time.sleep(0.2)
+    finally:
+        v.close()
+    assert [t for t, _ in logged] == [scene.STATIC_TOPIC] * 3   # nothing re-sent unasked
+    first, planned, other = (_entities(decode_scene(d)) for _, d in logged)
+    assert "route" not in first and len(first["obstacles"].cubes) == FIELD.n
+    assert [[p.x, p.y] for p in planned["route"].lines[0].points] == plan["waypoints"]
+    assert "route" not in other and len(other["obstacles"].cubes) == 1
