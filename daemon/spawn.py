@@ -60,11 +60,16 @@ def watch_parent_from_env() -> bool:
 
 def free_endpoint(host: str = "127.0.0.1") -> str:
     """``tcp/127.0.0.1:PORT`` with a port that was free a moment ago."""
+    return f"tcp/{free_address(host)}"
+
+
+def free_address(host: str = "127.0.0.1") -> str:
+    """``127.0.0.1:PORT`` with a port that was free a moment ago."""
     s = socket.socket()
     s.bind((host, 0))
     port = s.getsockname()[1]
     s.close()
-    return f"tcp/{host}:{port}"
+    return f"{host}:{port}"
 
 
 class DaemonProcess:
@@ -90,6 +95,9 @@ class DaemonProcess:
         More ``shovel run`` options (e.g. ``["--sim-start", "1", "16"]``).
     fault_injection
         Run with ``--allow-fault-injection`` (the ``shovel/R/sim`` queryable of tests).
+    foxglove
+        ``--foxglove``: the Foxglove server's HOST:PORT, ``"0"`` for none; default a free
+        loopback port (so daemons side by side never contend for 8765).
     """
 
     def __init__(self, log_dir: str | Path, *, config: str | Path | None = None,
@@ -97,7 +105,8 @@ class DaemonProcess:
                  env: dict[str, str] | None = None, zenoh_config: str | Path | None = None,
                  client_config: str | Path | None = None,
                  args: list[str] | None = None, fault_injection: bool = False,
-                 connect: list[str] | None = None, listen: bool = True) -> None:
+                 connect: list[str] | None = None, listen: bool = True,
+                 foxglove: str | None = None) -> None:
         self.log_dir = Path(log_dir)
         self.config = config
         self.rig = rig
@@ -109,12 +118,14 @@ class DaemonProcess:
         self.args = list(args or []) + (["--allow-fault-injection"] if fault_injection else [])
         self.connect = list(connect or [])
         self.listen = listen
+        self.foxglove = foxglove or free_address()
         self.proc: subprocess.Popen | None = None
         self.stderr_path = self.log_dir / "daemon-stderr.txt"
 
     def command(self) -> list[str]:
         cmd = [sys.executable, "-m", "shovel.daemon", "run", "--log-dir", str(self.log_dir),
-               "--rig", self.rig] + (["--listen", self.endpoint] if self.listen else [])
+               "--rig", self.rig, "--foxglove", self.foxglove] + \
+            (["--listen", self.endpoint] if self.listen else [])
         for ep in self.connect:
             cmd += ["--connect", ep]
         if self.config is not None:
