@@ -144,8 +144,8 @@ def obstacle_cubes(field: Any, size: float) -> list[CubePrimitive]:
 
 
 def sample_smooth(plan: dict) -> np.ndarray | None:
-    """The route with its turning arcs (the plan's ``segments``, docs/reference.md § Route segments) sampled about
-    400 points along its length; None when every segment is a line."""
+    """The route with its turning arcs (the plan's ``segments``, docs/reference.md § Route
+    segments) sampled about 400 points along its length; None when every segment is a line."""
     segments = plan.get("segments") or []
     if not segments or all(s.get("type") == "line" for s in segments):
         return None
