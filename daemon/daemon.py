@@ -1,12 +1,12 @@
 """``shovel run``: the daemon put together — driver, controller, loop, bus, log, systemd.
 
 Start-up order matters for real-time scheduling: the helper threads (MCAP writer, Zenoh's
-runtime and the request workers) and the planner process are started first, at the
-normal policy; then the main thread — the loop — takes SCHED_FIFO, memory locking and
-its CPU (threads created later would inherit the policy); then the driver is opened and
-read, and only then does systemd hear ``READY=1``. SIGTERM and SIGINT end the loop after
-the current cycle; the outputs are zeroed, ``STOPPING=1`` is sent and the MCAP file is
-finalized.
+runtime and the request workers, the Foxglove server and its viz thread) and the
+planner process are started first, at the normal policy; then the main thread — the
+loop — takes SCHED_FIFO, memory locking and its CPU (threads created later would inherit
+the policy); then the driver is opened and read, and only then does systemd hear
+``READY=1``. SIGTERM and SIGINT end the loop after the current cycle; the outputs are
+zeroed, ``STOPPING=1`` is sent and the MCAP file is finalized.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 
 from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
 from shovel.config.rig import RigConfig
-from shovel.config.settings import BusConfig, DaemonConfig, LogConfig
+from shovel.config.settings import BusConfig, DaemonConfig, LogConfig, VizConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, TransportLimits, decode_json
 from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
 from shovel.daemon.jobs import entry_field, parse_job_request, rig_for_driver
@@ -33,6 +33,7 @@ from shovel.daemon.logger import McapLogger
 from shovel.daemon.loop import ControlLoop
 from shovel.daemon.realtime import apply_realtime
 from shovel.daemon.sdnotify import Notifier
+from shovel.daemon.viz import Viz, scene_schemas
 from shovel.planning.coarse.space import space_of
 
 
@@ -52,13 +53,20 @@ class DaemonSettings:
     max_obstacles: int
     bus: BusConfig = BusConfig()
     fault_injection: bool = False   # serve shovel/R/sim (loopback rig, tests)
+    viz: VizConfig = VizConfig()    # the Foxglove view (listen None: no server)
 
     @classmethod
     def from_config(cls, cfg: RigConfig, rig: str | None = None,
                     listen: list[str] | None = None, log_dir: str | None = None,
                     zenoh_file: str | None = None, connect: list[str] | None = None,
-                    fault_injection: bool = False) -> DaemonSettings:
-        """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``) with these overrides."""
+                    fault_injection: bool = False,
+                    foxglove: str | None = None) -> DaemonSettings:
+        """``cfg``'s settings (``[daemon]``, ``[log]``, ``[bus]``, ``[viz]``) with these
+        overrides (``foxglove``: HOST:PORT or 0, read as ``[viz] listen``)."""
+        from shovel.config.validate import read_table
+
+        viz = cfg.viz if foxglove is None else \
+            read_table(VizConfig, {"listen": foxglove}, "--foxglove", base=cfg.viz)
         bus = cfg.bus
         default_dir = os.environ.get("LOGS_DIRECTORY", "").split(":")[0] or cfg.log.dir
         zfile = zenoh_file or bus.zenoh_config
@@ -72,7 +80,7 @@ class DaemonSettings:
                    connect=list(connect) if connect else list(bus.connect),
                    log_dir=Path(log_dir or default_dir), zenoh_file=zfile, daemon=cfg.daemon,
                    log=cfg.log, max_obstacles=cfg.limits.max_obstacles, bus=bus,
-                   fault_injection=fault_injection)
+                   fault_injection=fault_injection, viz=viz)
 
     def transport_limits(self) -> TransportLimits:
         """The Zenoh limits of the built-in configuration, from ``[bus]``."""
@@ -93,6 +101,25 @@ def _say(msg: str) -> None:
     print(f"shovel run: {msg}", file=sys.stderr, flush=True)
 
 
+class _StartupLines:
+    """The start-up lines, held back until the start has succeeded: a failed start says one
+    line (its error, docs/reference.md § Exit codes), not the steps that came before."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] | None = []
+
+    def say(self, msg: str) -> None:
+        if self.lines is None:
+            _say(msg)
+        else:
+            self.lines.append(msg)
+
+    def release(self) -> None:
+        lines, self.lines = self.lines or [], None
+        for msg in lines:
+            _say(msg)
+
+
 class Daemon:
     """One run of the daemon; :meth:`run` returns the exit code."""
 
@@ -110,10 +137,12 @@ class Daemon:
         self.bus: DaemonBus | None = None
         self.planner: PlannerProcess | None = None
         self.loop: ControlLoop | None = None
+        self.viz: Viz | None = None
         self.field = None
         self._goal_ids = itertools.count(1)
         self._travel = plane_travel(cfg)
         self._field_dirs = self._fields_dirs()
+        self._startup = _StartupLines()
 
     def _fields_dirs(self) -> list[Path]:
         from shovel.config import FIELDS_DIR
@@ -150,14 +179,17 @@ class Daemon:
             self.driver = make_driver(self.cfg, self.driver_kind, **options)
         step_cfg = rig_for_driver(self.cfg, self.driver)
         if step_cfg.step != self.cfg.step:
-            _say(f"the {self.driver.kind} driver runs the loop at {step_cfg.step:g} s "
-                 f"([rig] step {self.cfg.step:g} s)")
+            self._startup.say(f"the {self.driver.kind} driver runs the loop at "
+                              f"{step_cfg.step:g} s ([rig] step {self.cfg.step:g} s)")
             self.cfg = step_cfg
         if self.controller is None:
             self.controller = make_controller(self.cfg)
         self.field = self._load_field()
         d, lg = self.s.daemon, self.s.log
         lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
+        v = self.s.viz
+        self.viz = Viz(v.listen, scene_rate=v.scene_rate, backlog=v.backlog,
+                       name=f"shovel {self.s.rig}")
         self.logger = McapLogger(
             self.s.log_dir, self.s.rig, queue_bytes=int(lg.queue_mb * 1024 * 1024),
             chunk_size=int(lg.chunk_kb * 1024), flush_interval=lg.flush_interval,
@@ -165,7 +197,9 @@ class Daemon:
             max_lag=lg.max_lag, refused_per_s=lg.refused_per_s,
             metadata={"config": str(self.cfg.path), "step": repr(self.cfg.step),
                       "plane": ",".join(self.cfg.plane), "field": self.field.name,
-                      "driver": self.driver.kind})
+                      "driver": self.driver.kind},
+            schemas=scene_schemas(), tap=self.viz.tap)
+        self.viz.log = self.logger.log
         # fault injection (shovel/R/sim) exists only when asked for, on a rig that has it
         if self.s.fault_injection and not self.driver.injectable:
             raise InvalidConfig(f"--allow-fault-injection: the {self.driver.kind} driver "
@@ -199,6 +233,8 @@ class Daemon:
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         failed = False
+        started = False   # the loop ran: its log is the run's record, kept whatever follows
+        say = self._startup.say
         try:
             # the helper threads (MCAP writer, Zenoh's runtime, request workers) inherit
             # this: real-time below the loop, off the loop's CPU, so that a normal process
@@ -213,27 +249,35 @@ class Daemon:
             except OSError as e:
                 raise StartupFailed(f"cannot write the log in {self.s.log_dir}: "
                                     f"{e.strerror}") from None
-            _say(f"logging to {path}")
+            say(f"logging to {path}")
             try:  # the bus before the planner: a port taken ends the start-up at once
                 self.bus.open()
             except ShovelError as e:  # one line on stderr, exit 2; systemd is told why
                 failed = True
                 self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
                 raise
+            try:
+                self.viz.start()
+            except ShovelError as e:
+                failed = True
+                self.notifier.failed(f"{e.code}: {e.message}", getattr(e, "errno", None))
+                raise
+            self.viz.set_field(self.field)
             self.planner.start()  # (no goal reaches it before the loop runs)
             where = ", ".join(self.s.listen) if self.s.listen is not None else \
                 f"the endpoints of {self.s.zenoh_file}"
-            _say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
-                 + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
+            say(f"rig {self.s.rig!r} on {where or '(no listen)'}"
+                + (f", connected to {', '.join(self.s.connect)}" if self.s.connect else ""))
             cap = self.s.bus.max_sessions_per_user
-            _say(f"bus limits: {self.bus.limits.line()}, "
-                 + (f"{cap} per user" if cap else "no cap per user")
-                 + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
+            say(f"bus limits: {self.bus.limits.line()}, "
+                + (f"{cap} per user" if cap else "no cap per user")
+                + ("; fault injection on shovel/R/sim" if self.s.fault_injection else ""))
+            say(self.viz.line())
             # the loop thread's scheduling, after the helper threads exist
             sys.setswitchinterval(0.001)
             rt = apply_realtime(d.realtime_priority, list(d.cpus), d.mlockall)
             rt.merge_helpers(helpers)
-            _say(rt.line())
+            say(rt.line())
             self.logger.log("/log", {"event": "started", "realtime": rt.line(),
                                      "rig": self.s.rig, "listen": self.s.listen,
                                      "field": self.field.to_json(),
@@ -244,6 +288,8 @@ class Daemon:
                 loop.start()
             except ShovelError as e:
                 raise StartupFailed(f"driver: {e.code}: {e.message}") from None
+            started = True
+            self._startup.release()
             for w in self.driver.health().detail.get("warnings") or []:
                 _say(f"WARNING: {w}")
             if not self.driver.homed:
@@ -259,7 +305,9 @@ class Daemon:
             self._shutdown()
             for s, h in old.items():
                 signal.signal(s, h)
-            if self.logger is not None and self.logger.paths:
+            if self.logger is not None and not started:
+                self.logger.discard()   # a failed start leaves no log with no cycle in it
+            elif self.logger is not None and self.logger.paths:
                 _say("log: " + ", ".join(str(p) for p in self.logger.paths))
 
     def _quiet_gc(self) -> None:
@@ -290,7 +338,8 @@ class Daemon:
 
     def _shutdown(self) -> None:
         for step in (lambda: self.driver.stop(), lambda: self.driver.close(),
-                     lambda: self.bus.close(), lambda: self.planner.close(),
+                     lambda: self.bus.close(), lambda: self.viz.close(),
+                     lambda: self.planner.close(),
                      lambda: self.logger.close()):
             try:
                 step()
@@ -383,6 +432,7 @@ class Daemon:
         self.logger.log("/plan", {"id": goal_id, **plan_json, "planning_ms": planning_ms,
                                   "field": field.to_json(),
                                   "start": np.asarray(start).tolist()})
+        self.viz.set_plan(plan_json, field, req.target.tolist())
         reply = {"accepted": True, "id": goal_id, "planning_ms": planning_ms,
                  "reason": f"planned: {len(plan.waypoints)} waypoints, length "
                            f"{plan.length:.6g}, from "
@@ -441,6 +491,8 @@ class Daemon:
             self._log_goal({"id": None, "event": "field", **reply})
             return reply
         v = self.loop.request("set_field", field=field)
+        if v.accepted:
+            self.viz.set_field(field)
         self._log_goal({"id": None, "event": "field", "accepted": v.accepted,
                         "reason": v.reason, "field": field.to_json()})
         return self._verdict(v, field=field.name)
