@@ -139,6 +139,13 @@ class PlanningTimeout(PlanningError):
     code = "planning_timeout"
 
 
+class RouteTooComplex(PlanningError):
+    """A route whose corridors would cost more than ``[limits] max_route_work`` (sampled
+    legs x obstacles): refused before that work is spent."""
+
+    code = "route_too_complex"
+
+
 # -- the offline study (report ch. 7) -----------------------------------------------------
 class StudyError(ShovelError):
     """A study request that cannot be carried out."""

@@ -132,6 +132,10 @@ class Limits:
     """nesting of that JSON (a valid request is at most 5 deep); 16"""
     max_obstacles: int = setting(2000, integer, lo=1, hi=1_000_000)
     """obstacles of a field sent inline or named in a request; 2000"""
+    max_route_work: int = setting(2_000_000, integer, lo=1, hi=1_000_000_000)
+    """sampled route legs x field obstacles a goal's corridors may cost (about 1 s of the
+    planner process's time per million here); a goal beyond is refused with
+    ``route_too_complex``; 2000000"""
 
 
 @dataclass(frozen=True)

@@ -91,6 +91,10 @@ class SafetyConfig:
     """the |u| from which an axis must move; 0.25"""
     stall_counts: float = setting(3.0, positive, allow_zero=True)
     """counts; an axis whose counts span no more than this has not moved; 3"""
+    command_timeout_s: float = setting(0.1, positive, allow_zero=True, unit="s")
+    """s; the amplifier watchdog: no command for this long and the outputs drop to zero
+    (the loopback plant models it; the CANopen module's watchdog defaults to it; which
+    back ends have one: docs/drivers.md; 0: none); 0.1"""
     jog_max_counts: int = setting(400, integer, lo=1)
     """counts; the longest jog (``Driver.jog``, ``shovel jog``); 400"""
     jog_max_time_s: float = setting(10.0, positive, unit="s")
@@ -440,6 +444,9 @@ class DaemonConfig:
     """solver failures in a row before the fault ``solver_failed``; 10"""
     progress_timeout: float = setting(10.0, positive, allow_zero=True, unit="s")
     """s a move may not get closer to its goal before ``no_progress`` (0: off); 10"""
+    max_late_steps: float = setting(10.0, number, lo=1.0, hi=1000.0)
+    """steps; a cycle starting more than this many steps late is the fault
+    ``loop_stalled`` (outputs zero: no command stays applied across a stall); 10"""
     range_slack_counts: int = setting(200, integer, lo=0)
     """counts; a reading this far past an end-stop is a fault; 200"""
     realtime_priority: int = setting(0, integer, lo=0)

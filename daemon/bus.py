@@ -42,6 +42,7 @@ import queue
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 
@@ -482,12 +483,17 @@ class DaemonBus:
                         pass  # the reply went out; the record is the logger's business
                 return
             try:
-                q.put_nowait(query)
+                q.put_nowait((time.monotonic_ns(), query))
             except queue.Full:
                 self.busy_rejections += 1
                 self._reply(query, {"accepted": False, "error": "busy",
                                     "reason": f"busy: {q.qsize()} {kind} requests waiting"})
         return on_query
+
+    def current_arrival(self) -> int | None:
+        """When the request this (worker) thread is answering arrived (``time.monotonic_ns``
+        on Zenoh's thread, before it waited in the queue); None on any other thread."""
+        return getattr(self._served, "arrived", None)
 
     def current_payload(self) -> bytes | None:
         """The payload of the request this (worker) thread is answering, as it came in
@@ -509,19 +515,20 @@ class DaemonBus:
 
     def _serve(self, kind: str, q: queue.Queue) -> None:
         while True:
-            query = q.get()
-            if query is None:
+            item = q.get()
+            if item is None:
                 return
+            arrived, query = item
             self.requests += 1
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                self._served.payload = payload
+                self._served.payload, self._served.arrived = payload, arrived
                 reply = self.handler(kind, payload)
             except Exception as e:  # a bug or a hostile request: answer, keep serving
                 reply = {"accepted": False, "error": "internal",
                          "reason": f"internal error: {type(e).__name__}: {e}"}
             finally:
-                self._served.payload = None
+                self._served.payload = self._served.arrived = None
             self._reply(query, reply)
 
     def close(self) -> None:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from shovel.config.errors import InvalidConfig, InvalidGoal, ShovelError, StartupFailed
+from shovel.config.errors import InvalidConfig, ShovelError, StartupFailed
 from shovel.config.rig import RigConfig
 from shovel.config.settings import BusConfig, DaemonConfig, LogConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, TransportLimits, decode_json
@@ -184,7 +184,8 @@ class Daemon:
             log=self.logger.log, notifier=self.notifier, range_slack=d.range_slack_counts,
             healthy=lambda: self.logger.alive, log_failure=lambda: self.logger.failure,
             reopen_log=self.logger.reopen, max_fallback_cycles=d.max_fallback_cycles,
-            progress_timeout=d.progress_timeout, log_lag=lambda: self.logger.lag)
+            progress_timeout=d.progress_timeout, log_lag=lambda: self.logger.lag,
+            max_late_steps=d.max_late_steps)
         self.loop.field = self.field
 
     def run(self) -> int:
@@ -342,6 +343,8 @@ class Daemon:
 
     def _goal(self, obj: Any) -> dict:
         goal_id = next(self._goal_ids)
+        arrived = self.bus.current_arrival() if self.bus is not None else None
+        arrived = time.monotonic_ns() if arrived is None else arrived
         t0 = time.monotonic()
         request = obj if not isinstance(obj, dict) or "field" not in obj or \
             not isinstance(obj.get("field"), dict) else {**obj, "field": "<inline>"}
@@ -350,16 +353,19 @@ class Daemon:
                                      self.s.max_obstacles)
             field = req.field if req.field is not None else self.loop.field
             check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
-            prep = self.loop.request("prepare_goal")
-            if isinstance(prep, Verdict):
-                raise InvalidGoal(prep.reason)
+            prep = self.loop.request("prepare_goal", arrived_ns=arrived)
+            if isinstance(prep, Verdict):     # not answered (timeout): not carried out
+                prep = {"verdict": prep}
             if not prep["verdict"].accepted:
                 reply = self._verdict(prep["verdict"], id=goal_id)
                 self._log_goal({"id": goal_id, "event": "rejected", "request": request,
                                 **reply})
                 return reply
             start = prep["start"]
-            plan = self.planner.plan(field=entry_field(field, start, self._travel),
+            plan, route = self.planner.plan_route(
+                                     self.controller.route_spec(),
+                                     self.cfg.limits.max_route_work,
+                                     field=entry_field(field, start, self._travel),
                                      start=np.asarray(start).tolist(),
                                      goal=req.target.tolist(),
                                      margin=self.s.daemon.margin,
@@ -368,8 +374,11 @@ class Daemon:
                                      turn=req.turn or self.s.daemon.turn, count_unpruned=False,
                                      axis_limits=space_of(len(self.cfg.plane)).axis_limits(
                                          self.cfg))
+            # the QP for the route's shape, built here if it differs (never on the loop)
+            mpc = self.controller.prepare_mpc(route.rows)
             v = self.loop.request("start_goal", goal_id=goal_id, plan=plan,
-                                  target=req.target, field=field, start=start)
+                                  target=req.target, field=field, start=start,
+                                  arrived_ns=arrived, route=route, mpc=mpc)
             if not v.accepted:
                 reply = self._verdict(v, id=goal_id)
                 self._log_goal({"id": goal_id, "event": "rejected", "request": request,
@@ -442,7 +451,8 @@ class Daemon:
 
     def _sim(self, obj: Any) -> dict:
         """Loopback rig only: ``{"inject": FAULT, "axis"?, "counts"?}`` or ``{"clear": true}``;
-        FAULT ``"solver"`` (with ``"cycles"``) makes the QP solver fail that many cycles."""
+        FAULT ``"solver"`` (with ``"cycles"``) makes the QP solver fail that many cycles,
+        ``"freeze"`` (with ``"ms"``) blocks the loop thread that long."""
         if not isinstance(obj, dict):
             return {"accepted": False, "error": "invalid_request", "reason": "expected object"}
         if obj.get("clear"):
@@ -452,7 +462,7 @@ class Daemon:
         if not isinstance(fault, str):
             return {"accepted": False, "error": "invalid_request",
                     "reason": 'expected {"inject": FAULT} or {"clear": true}'}
-        params = {k: obj[k] for k in ("counts", "cycles") if isinstance(obj.get(k), int)}
+        params = {k: obj[k] for k in ("counts", "cycles", "ms") if isinstance(obj.get(k), int)}
         axis = obj.get("axis") if isinstance(obj.get("axis"), str) else None
         v = self.loop.request("inject", fault=fault, axis=axis, **params)
         return self._verdict(v)

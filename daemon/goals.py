@@ -13,9 +13,14 @@ failure is the reply's reason:
    says where the plan must start;
 5. the coarse planner finds a route with the turning limits (``plan()``), in a separate
    process (:class:`PlannerProcess`), so planning never takes the loop's CPU time slice
-   or its interpreter lock; a planner that runs past its timeout is killed and restarted.
+   or its interpreter lock; a planner that runs past its timeout is killed and restarted;
+6. the same process prepares what following the route needs
+   (:func:`~shovel.planning.control.controller.prepare_route`: the sampled route and every
+   leg's corridor), refusing a route over ``[limits] max_route_work`` legs x obstacles
+   (``route_too_complex``) before spending that work.
 
-Only then is the plan handed to the loop, which starts ``moving``.
+Only then is the finished route handed to the loop, which swaps it in and starts
+``moving``: nothing a goal costs runs on the loop thread.
 """
 
 from __future__ import annotations
@@ -163,9 +168,14 @@ def _planner_main(conn, nice: int, parent: int | None = None) -> None:
             return
         if job is None:
             return
-        kwargs = job
+        kwargs = dict(job)
+        prepare = kwargs.pop("prepare", None)
         try:
             result = plan(**kwargs)
+            if prepare is not None:
+                from shovel.planning.control.controller import prepare_route
+
+                result = (result, prepare_route(result, prepare["spec"], prepare["max_work"]))
             conn.send(("ok", result))
         except ShovelError as e:
             conn.send(("error", (type(e).__name__, e.code, e.message)))
@@ -204,6 +214,13 @@ class PlannerProcess:
             raise PlanningTimeout(f"the planner process did not start within {timeout:g} s")
         tag, _ = self._conn.recv()
         self._ready = tag == "ready"
+
+    def plan_route(self, spec: Any, max_work: int | None, **kwargs: Any):
+        """``(plan, prepared route)``: :meth:`plan`, then
+        :func:`~shovel.planning.control.controller.prepare_route` with ``spec`` (the
+        controller's :class:`~shovel.planning.control.controller.RouteSpec`) in the worker,
+        within the same timeout."""
+        return self.plan(prepare={"spec": spec, "max_work": max_work}, **kwargs)
 
     def plan(self, **kwargs: Any):
         """``plan(**kwargs)`` in the worker; its typed error re-raised here."""

@@ -9,9 +9,9 @@
                          ▼  │                        │
                        moving ── within tolerance ─► arrived
                          │        for settle_time
-         stop (any mode but fault/starting) ─► stopped ── hold / reset / goal ─► idle / moving
-         fault (any mode) ─► fault ── reset (driver recovered) ─► idle
-         home / jog (idle, arrived, stopped) ─► homing / jogging ── job done ─► idle
+         stop (any mode but starting) ─► stopped (latched) ── arm ─► idle
+         fault (any mode) ─► fault ── reset (driver recovered) ─► idle (stopped if latched)
+         home / jog (idle, arrived) ─► homing / jogging ── job done ─► idle
 
 ``idle`` and ``arrived`` hold position (the controller's hold), ``moving`` follows the
 accepted plan, ``starting``, ``stopped`` and ``fault`` put every output at zero. A goal
@@ -20,6 +20,13 @@ arrives when the controller's distance to the route's end stays within ``toleran
 seconds (so every subscriber sees it) before the daemon calls itself ``idle`` again,
 still holding the goal. A fault is left only by ``reset``, and only once the loop has
 re-opened the driver and read it (:meth:`Lifecycle.recovered`).
+
+A ``stop`` *latches* (``latched``): from then on every goal, hold, reset out of
+``stopped`` and job is refused with the code ``stopped`` until an operator sends the one
+explicit re-arm command, ``arm`` (``shovel cmd arm``), which holds the rig where it is. A
+stop in fault latches too: the reset that clears the fault then leaves the rig
+``stopped``, not holding. (The loop also cancels every goal that arrived before the stop;
+daemon/requests.py.)
 
 ``homing`` and ``jogging`` are the driver's own procedures (``Driver.home``, ``Driver.jog``,
 run by the loop one step a cycle): the loop's outputs are zero and the job drives the
@@ -57,7 +64,7 @@ class Action(StrEnum):
 ACTIONS = {Mode.STARTING: Action.ZERO, Mode.IDLE: Action.HOLD, Mode.MOVING: Action.FOLLOW,
            Mode.ARRIVED: Action.HOLD, Mode.STOPPED: Action.ZERO, Mode.FAULT: Action.ZERO,
            Mode.HOMING: Action.ZERO, Mode.JOGGING: Action.ZERO}
-COMMANDS = ("stop", "hold", "reset")
+COMMANDS = ("stop", "hold", "reset", "arm")
 #: the driver's procedures and the mode each runs in
 JOBS = {"home": Mode.HOMING, "jog": Mode.JOGGING}
 JOB_MODES = frozenset(JOBS.values())
@@ -102,6 +109,7 @@ class Lifecycle:
     goal_id: int | None = None
     fault_kind: str | None = None
     homed: bool = True
+    latched: bool = False
     history: list[Transition] = field(default_factory=list)
     _within_since: float | None = None
 
@@ -127,10 +135,17 @@ class Lifecycle:
             raise RuntimeError(f"ready() in mode {self.mode}")
         return self._go(t, Mode.IDLE, "ready")
 
+    def latched_verdict(self) -> Verdict:
+        """The refusal of anything that would drive the rig while the stop latch holds."""
+        return Verdict(False, "stopped: the stop latch holds; re-arm with `shovel cmd arm` "
+                       "(the rig then holds where it is)", "stopped")
+
     def goal_verdict(self) -> Verdict:
         """Whether a goal may be planned now (before any planning is spent on it)."""
         if self.mode is Mode.STARTING:
             return Verdict(False, "the daemon is starting", "not_ready")
+        if self.latched and self.mode is not Mode.FAULT:
+            return self.latched_verdict()
         if self.mode is Mode.FAULT:
             return Verdict(False, f"in fault ({self.fault_kind}): send reset first", "fault")
         if self.mode in JOB_MODES:
@@ -171,37 +186,50 @@ class Lifecycle:
         return self._go(t, Mode.FAULT, f"fault: {kind}")
 
     def command(self, t: float, cmd: str) -> Verdict:
-        """``stop``, ``hold`` or ``reset``. A ``reset`` in fault is only accepted here;
-        the loop then recovers the driver and calls :meth:`recovered`."""
+        """``stop``, ``hold``, ``reset`` or ``arm``. A ``reset`` in fault is only accepted
+        here; the loop then recovers the driver and calls :meth:`recovered`. ``stop``
+        latches; only ``arm`` releases the latch (module docstring)."""
         m = self.mode
         if cmd == "stop":
             if m is Mode.STARTING:
                 return Verdict(False, "the daemon is starting (outputs are zero)", "not_ready")
+            self.latched = True
             if m is Mode.FAULT:
-                return Verdict(True, "in fault: outputs are already zero")
+                return Verdict(True, "in fault: outputs are already zero; stop latched "
+                               "(after reset: `shovel cmd arm`)")
             if m is not Mode.STOPPED:
                 self._go(t, Mode.STOPPED, "stop")
-            return Verdict(True, "stopped: outputs zero")
+            return Verdict(True, "stopped: outputs zero, latched until `shovel cmd arm`")
+        if cmd == "arm":
+            if m is Mode.FAULT:
+                return Verdict(False, f"in fault ({self.fault_kind}): send reset first", "fault")
+            if m is not Mode.STOPPED:
+                return Verdict(False, f"not stopped (mode {m}): nothing to arm", "not_stopped")
+            self.latched = False
+            self._go(t, Mode.IDLE, "arm")
+            return Verdict(True, "armed: holding position")
         if cmd == "hold":
             if m is Mode.STARTING:
                 return Verdict(False, "the daemon is starting", "not_ready")
             if m is Mode.FAULT:
                 return Verdict(False, f"in fault ({self.fault_kind}): send reset first", "fault")
+            if self.latched:
+                return self.latched_verdict()
             self._go(t, Mode.IDLE, "hold")
             return Verdict(True, "holding position")
         if cmd == "reset":
             if m is Mode.FAULT:
                 return Verdict(True, "resetting: re-opening the driver")
             if m is Mode.STOPPED:
-                self._go(t, Mode.IDLE, "reset")
-                return Verdict(True, "reset: holding position")
+                return self.latched_verdict()
             return Verdict(False, f"nothing to reset (mode {m})", "not_faulted")
         return Verdict(False, f"unknown command {cmd[:40]!r}; one of {', '.join(COMMANDS)}",
                        "unknown_command")
 
     def job_verdict(self, kind: str) -> Verdict:
         """Whether the driver's procedure ``kind`` (``home``, ``jog``) may start now: from
-        idle, arrived or stopped (not while moving: stop or hold first)."""
+        idle or arrived (not while moving: stop or hold first; not while the stop latch
+        holds: arm first)."""
         m = self.mode
         if m is Mode.STARTING:
             return Verdict(False, "the daemon is starting", "not_ready")
@@ -211,6 +239,8 @@ class Lifecycle:
             return Verdict(False, f"{m.value}: wait for it to end, or send stop", "busy")
         if m is Mode.MOVING:
             return Verdict(False, "moving to a goal: send stop or hold first", "busy")
+        if self.latched:
+            return self.latched_verdict()
         return Verdict(True, "ok")
 
     def start_job(self, t: float, kind: str) -> Transition:
@@ -224,8 +254,9 @@ class Lifecycle:
         return self._go(t, Mode.IDLE, cause)
 
     def recovered(self, t: float) -> Transition:
-        """The driver is back after a reset: hold position."""
+        """The driver is back after a reset: hold position (``stopped`` if a stop latched:
+        outputs zero until ``arm``)."""
         if self.mode is not Mode.FAULT:
             raise RuntimeError(f"recovered() in mode {self.mode}")
         self.fault_kind = None
-        return self._go(t, Mode.IDLE, "reset")
+        return self._go(t, Mode.STOPPED if self.latched else Mode.IDLE, "reset")

@@ -31,6 +31,7 @@ Overrun policy — *run late at once, stay on the grid, skip what is lost*
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
 import threading
@@ -130,14 +131,43 @@ def sleep_until(deadline: float, clock: Callable[[], float] = time.monotonic) ->
         time.sleep(remaining)
 
 
+_request_ids = itertools.count(1)
+
+
 @dataclass
 class LoopRequest:
-    """A request posted to the loop by another thread; the loop answers within a cycle."""
+    """A request posted to the loop by another thread; the loop answers within a cycle.
+
+    A request is either served or cancelled, never both: the loop :meth:`take` s it
+    before its handler runs, the poster :meth:`cancel` s it when it gives up waiting, and
+    whichever comes first wins (under the request's own lock). A cancelled request is
+    dropped unserved; a taken one is waited for, whatever the poster's timeout, so the
+    reply tells what the loop did.
+    """
 
     kind: str
     args: dict = field(default_factory=dict)
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
+    id: int = field(default_factory=lambda: next(_request_ids))
+    state: str = "queued"            # queued | taken | cancelled
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def take(self) -> bool:
+        """The loop is about to serve it: True unless it was cancelled."""
+        with self._lock:
+            if self.state != "queued":
+                return False
+            self.state = "taken"
+            return True
+
+    def cancel(self) -> bool:
+        """The poster gives up: True if the loop had not taken it (it never will)."""
+        with self._lock:
+            if self.state != "queued":
+                return False
+            self.state = "cancelled"
+            return True
 
     def answer(self, result: Any) -> None:
         self.result = result
@@ -224,6 +254,10 @@ class ControlLoop:
     progress_timeout
         Seconds a move may go without getting closer to its goal along the route before
         that is a ``no_progress`` fault (:class:`ProgressWatch`; 0 disables).
+    max_late_steps
+        A cycle that starts more than this many steps after the slot that follows the
+        previous cycle's (the process was frozen, a phase blocked) is the fault
+        ``loop_stalled``: the last command must not stay applied across a stall.
     """
 
     def __init__(self, cfg, driver, controller, lifecycle: Lifecycle | None = None, *,
@@ -236,7 +270,8 @@ class ControlLoop:
                  log_failure: Callable[[], str | None] | None = None,
                  reopen_log: Callable[[], bool] | None = None,
                  max_fallback_cycles: int = 10, progress_timeout: float = 10.0,
-                 log_lag: Callable[[], float] | None = None) -> None:
+                 log_lag: Callable[[], float] | None = None,
+                 max_late_steps: float = 5.0) -> None:
         self.cfg = cfg
         self.step = float(cfg.step)
         self.driver = driver
@@ -254,6 +289,11 @@ class ControlLoop:
         self.status_interval = status_interval
         self.max_overrun_streak = max_overrun_streak
         self.max_fallback_cycles = int(max_fallback_cycles)
+        self.max_late_steps = float(max_late_steps)
+        # goals that arrived (bus time, time.monotonic_ns) before this are cancelled: the
+        # last stop or fault, and why (daemon/requests.py)
+        self.cancel_before_ns = 0
+        self.cancel_why: tuple[str, str] = ("stopped", "stop")
         self.progress = ProgressWatch(float(progress_timeout), self.lifecycle.tolerance)
         self._fallback_streak = 0
         self._starved: int | None = None   # injected solver failure: the cycle it ends
@@ -287,11 +327,21 @@ class ControlLoop:
 
     # -- other threads' side ----------------------------------------------------------
     def request(self, kind: str, timeout: float = 2.0, **args: Any) -> Any:
-        """Post a request and wait for the loop's answer (a :class:`Verdict` or a value)."""
+        """Post a request and wait for the loop's answer (a :class:`Verdict` or a value).
+
+        Not taken by the loop within ``timeout``: cancelled (the loop will never serve
+        it) and refused with ``timeout``. Taken: the loop's own answer, however late."""
         req = LoopRequest(kind, args)
         self.inbox.put(req)
-        if not req.done.wait(timeout):
-            return Verdict(False, f"the loop did not answer within {timeout:g} s", "timeout")
+        if req.done.wait(timeout):
+            return req.result
+        if req.cancel():
+            return Verdict(False, f"the loop did not answer within {timeout:g} s: request "
+                           f"{req.id} ({kind}) cancelled, not carried out", "timeout")
+        while not req.done.wait(0.5):   # the loop is serving it: its answer is the truth
+            if not self.running and not req.done.is_set():
+                return Verdict(False, f"the loop ended while serving request {req.id} "
+                               f"({kind})", "not_running")
         return req.result
 
     def stop(self) -> None:
@@ -333,31 +383,42 @@ class ControlLoop:
         self.running = True
         start = self.clock()
         self.scheduler = Scheduler(self.step, start)
-        deadline = start
+        deadline = expected = start
         try:
             while not self._stop.is_set():
                 woke = sleep_until(deadline, self.clock)
                 if self._stop.is_set():
                     break
-                self.run_cycle(woke, woke - deadline)
+                self.run_cycle(woke, woke - deadline, woke - expected)
                 if max_cycles is not None and self.cycle >= max_cycles:
                     break
                 end = self.clock()
                 if duration is not None and end - start >= duration:
                     break
                 before = self.scheduler.overruns
+                expected = self.scheduler.deadline(self.scheduler.slot + 1)
                 deadline = self.scheduler.next_slot(end)
                 self._overrun_streak = self._overrun_streak + 1 \
                     if self.scheduler.overruns > before else 0
         finally:
             self.running = False
 
-    def run_cycle(self, woke: float, lateness: float) -> None:
+    def run_cycle(self, woke: float, lateness: float, stall: float | None = None) -> None:
         """One cycle (public so tests can drive it on a stepped clock): read, serve
-        requests, update, write, publish, log, each timed into ``timing`` (ms)."""
+        requests, update, write, publish, log, each timed into ``timing`` (ms).
+
+        ``stall`` is how late the cycle starts after the slot that follows the previous
+        cycle's (``lateness`` is after its own slot, which skips the slots lost to an
+        overrun); more than ``max_late_steps`` steps is the fault ``loop_stalled``."""
         c0 = self.clock()
         cy = Cycle(woke, self.step, self._zero)
         self._read(cy)
+        late = lateness if stall is None else max(lateness, stall)
+        if late > self.max_late_steps * self.step and self.cycle > 0 and \
+                self.lifecycle.mode is not Mode.FAULT:
+            cy.fault = ("loop_stalled", f"the cycle started {late:.3f} s late "
+                        f"({late / self.step:.1f} steps, more than [daemon] max_late_steps "
+                        f"{self.max_late_steps:g}): the last command was applied that long")
         t1 = self.clock()
         cy.timing["read"] = _ms(t1 - c0)
         self._serve_requests(cy)
@@ -541,6 +602,8 @@ class ControlLoop:
         tr = lc.fault(t, kind)
         if tr is None:
             return
+        self.cancel_before_ns, self.cancel_why = time.monotonic_ns(), ("cancelled",
+                                                                       f"fault {kind}")
         try:
             self.driver.stop()
         except Exception:

@@ -33,6 +33,11 @@ def serve_requests(loop: ControlLoop, t: float, limit: int = 8) -> None:
             req = loop.inbox.get_nowait()
         except queue.Empty:
             return
+        if not req.take():   # cancelled by its poster (timed out): never carried out
+            if loop.log is not None:
+                loop.log("/log", {"event": "request_cancelled", "request": req.id,
+                                  "kind": req.kind, "cycle": loop.cycle}, time.time_ns())
+            continue
         handler = HANDLERS.get(req.kind)
         if handler is None:
             req.answer(Verdict(False, f"internal error: no request {req.kind!r}", "internal"))
@@ -46,10 +51,18 @@ def serve_requests(loop: ControlLoop, t: float, limit: int = 8) -> None:
 
 # -- commands ---------------------------------------------------------------------------
 def cmd(loop: ControlLoop, t: float, cmd: str) -> Verdict:
-    """``stop``, ``hold`` or ``reset`` (:meth:`~shovel.daemon.lifecycle.Lifecycle.command`);
-    a ``reset`` in fault re-opens the driver (:func:`recover`) before it is accepted."""
+    """``stop``, ``hold``, ``reset`` or ``arm``
+    (:meth:`~shovel.daemon.lifecycle.Lifecycle.command`); a ``reset`` in fault re-opens the
+    driver (:func:`recover`) before it is accepted. An accepted ``stop`` latches and cancels
+    every goal that arrived before it, queued or being planned (:func:`goal_cancelled`)."""
     lc = loop.lifecycle
     before = lc.mode
+    if cmd == "stop":
+        v = lc.command(t, cmd)
+        if v.accepted:
+            loop.cancel_before_ns, loop.cancel_why = time.monotonic_ns(), ("stopped", "stop")
+            abandon_goal(loop, cmd)
+        return v
     if cmd == "reset" and before is Mode.FAULT:
         lc.command(t, cmd)
         try:
@@ -69,9 +82,16 @@ def cmd(loop: ControlLoop, t: float, cmd: str) -> Verdict:
         abandon_goal(loop, cmd)
     elif v.accepted and lc.mode is Mode.IDLE and cmd == "hold":
         loop._hold_at(loop.plane)
-    elif v.accepted and lc.mode is Mode.STOPPED:
-        abandon_goal(loop, cmd)
     return v
+
+
+def goal_cancelled(loop: ControlLoop, arrived_ns: int | None) -> Verdict | None:
+    """The refusal of a goal that arrived (bus time, ``time.monotonic_ns``) before the
+    last stop or fault, else None: a stop cancels what came before it, wherever it is."""
+    if arrived_ns is not None and arrived_ns <= loop.cancel_before_ns:
+        code, why = loop.cancel_why
+        return Verdict(False, f"cancelled: a {why} came after this goal arrived", code)
+    return None
 
 
 def resume(loop: ControlLoop) -> None:
@@ -106,10 +126,10 @@ def abandon_goal(loop: ControlLoop, why: str) -> None:
 
 
 # -- goals and the field ----------------------------------------------------------------
-def prepare_goal(loop: ControlLoop, t: float) -> dict:
+def prepare_goal(loop: ControlLoop, t: float, arrived_ns: int | None = None) -> dict:
     """Hold still for the planner; return where the plan must start."""
     lc = loop.lifecycle
-    v = lc.goal_verdict()
+    v = goal_cancelled(loop, arrived_ns) or lc.goal_verdict()
     if not v.accepted:
         return {"verdict": v}
     if lc.mode is Mode.MOVING:
@@ -122,10 +142,17 @@ def prepare_goal(loop: ControlLoop, t: float) -> dict:
 
 
 def start_goal(loop: ControlLoop, t: float, goal_id: int, plan: Any, target: Any,
-               field: Any = None, start: Any = None) -> Verdict:
+               field: Any = None, start: Any = None, arrived_ns: int | None = None,
+               route: Any = None, mpc: Any = None) -> Verdict:
     """Follow ``plan`` to ``target`` (refused if the rig moved since :func:`prepare_goal`
-    gave ``start``)."""
+    gave ``start``, or a stop or fault came after the goal arrived). ``route`` is the plan
+    prepared off the loop (:func:`~shovel.planning.control.controller.prepare_route`) and
+    ``mpc`` its QP if the shape changes: the loop only swaps them in. Without ``route``
+    (tests) the plan is prepared here."""
     lc = loop.lifecycle
+    cancelled = goal_cancelled(loop, arrived_ns)
+    if cancelled is not None:
+        return cancelled
     if start is not None and loop.hold_point is not None and \
             not np.allclose(loop.hold_point, start):
         return Verdict(False, "the rig moved while the goal was planned (another goal or "
@@ -138,7 +165,10 @@ def start_goal(loop: ControlLoop, t: float, goal_id: int, plan: Any, target: Any
         loop.controller.reset(dict(loop.counts))
     if field is not None:
         loop.field = field
-    loop.controller.set_plan(plan)
+    if route is not None:
+        loop.controller.install_route(route, mpc)
+    else:
+        loop.controller.set_plan(plan)
     loop.progress.start(plan.waypoints, t)
     loop.goal = {"id": goal_id, "target": [float(x) for x in target], "status": "moving",
                  "length": float(plan.length)}
@@ -166,7 +196,19 @@ def snapshot(loop: ControlLoop, t: float) -> dict:
 # -- fault injection (the loopback rig) -------------------------------------------------
 def inject(loop: ControlLoop, t: float, fault: str, axis: str | None = None,
            **params: Any) -> Verdict:
-    """A driver fault (``Driver.inject``) or ``"solver"`` (:func:`starve_solver`)."""
+    """A driver fault (``Driver.inject``), ``"solver"`` (:func:`starve_solver`) or
+    ``"freeze"``: the loop thread blocks ``ms`` milliseconds here (at most 10 s), as a loop
+    stuck in a phase would, while the bus threads go on (the request timeouts, the
+    ``loop_stalled`` fault that follows)."""
+    if fault == "freeze":
+        ms = int(params.get("ms", 1000))
+        if not 1 <= ms <= 10_000:
+            return Verdict(False, "ms must be 1 .. 10000", "invalid_request")
+        if loop.log is not None:
+            loop.log("/log", {"event": "inject", "fault": fault, "ms": ms,
+                              "cycle": loop.cycle}, time.time_ns())
+        time.sleep(ms / 1000.0)
+        return Verdict(True, f"the loop was frozen for {ms} ms")
     if fault == "solver":
         v = starve_solver(loop, int(params.get("cycles", 10)))
     else:

@@ -86,6 +86,9 @@ class LoopbackDriver(SafeDriver):
                                    limits={a: (cfg.axes[a].counts_min, cfg.axes[a].counts_max)
                                            for a in self.axes})
         self._u: dict[str, float] = {a: 0.0 for a in self.axes}
+        self.command_timeout = float(s.safety.command_timeout_s)
+        self._cmd_t = 0.0                  # plant time of the last command
+        self.watchdog_trips = 0            # times the amplifier watchdog zeroed the inputs
         self._t0 = 0.0                     # wall time at plant time 0
         self._stale: Reading | None = None
         self._disconnected = False
@@ -100,7 +103,29 @@ class LoopbackDriver(SafeDriver):
         if self.clock != "wall" or not self.is_open:
             return
         lag = time.monotonic() - self._t0 - self.plant.t
-        self.plant.steps(self._plant_input(), int(lag / self.plant.internal_dt))
+        self._run_plant(int(lag / self.plant.internal_dt))
+
+    def _run_plant(self, n: int) -> None:
+        """``n`` internal steps of the plant with the held input, as the amplifiers would
+        apply it: ``command_timeout_s`` after the last command their watchdog puts every
+        input at zero (a frozen controller must not leave its last command applied)."""
+        u = self._plant_input()
+        if n <= 0:
+            return
+        if self.command_timeout > 0 and any(u.values()):
+            dt = self.plant.internal_dt
+            k = max(0, min(n, int((self._cmd_t + self.command_timeout - self.plant.t) / dt)))
+            self.plant.steps(u, k)
+            if k < n:
+                self._u = {a: 0.0 for a in self.axes}
+                self.watchdog_trips += 1
+                self.plant.steps(self._u, n - k)
+            return
+        self.plant.steps(u, n)
+
+    def _commanded(self, u: Mapping[str, float]) -> None:
+        self._u = {a: float(u.get(a, 0.0)) for a in self.axes}
+        self._cmd_t = self.plant.t
 
     def _plant_input(self) -> dict[str, float]:
         # a lost link leaves the amplifiers unpowered (their watchdog), as on the rig
@@ -115,6 +140,10 @@ class LoopbackDriver(SafeDriver):
         """Stepped clock: move the simulation on by ``dt`` with the held input."""
         if self.clock != "stepped":
             raise InvalidConfig("loopback driver: advance() is for the stepped clock")
+        if self.command_timeout > 0 and any(self._plant_input().values()) and \
+                self.plant.t + dt > self._cmd_t + self.command_timeout:
+            self._run_plant(int(round(dt / self.plant.internal_dt)))
+            return
         self.plant.step(self._plant_input(), dt)
 
     def min_step(self) -> float:
@@ -144,7 +173,7 @@ class LoopbackDriver(SafeDriver):
         self._sync()
         if self._disconnected:
             raise LinkLost("loopback driver: connection lost (injected)")
-        self._u = dict(commands)
+        self._commanded(commands)
 
     def _stop(self) -> None:
         self._sync()
@@ -158,7 +187,7 @@ class LoopbackDriver(SafeDriver):
 
     def _detail(self) -> dict:
         return {"clock": self.clock, "plant_t": self.plant.t,
-                "injected": self.injected()}
+                "injected": self.injected(), "watchdog_trips": self.watchdog_trips}
 
     # -- homing and jogging (simulated: the plant driven directly) ---------------------
     def _drive(self, u: Mapping[str, float]) -> dict[str, int]:
@@ -166,7 +195,7 @@ class LoopbackDriver(SafeDriver):
         self._sync()
         if self._disconnected:
             raise LinkLost("loopback driver: connection lost (injected)")
-        self._u = {a: float(u.get(a, 0.0)) for a in self.axes}
+        self._commanded(u)
         return self.plant.counts()
 
     def _home_steps(self) -> Generator[dict, None, dict]:

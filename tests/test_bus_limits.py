@@ -120,7 +120,7 @@ def test_handshakes_are_bounded_in_number_and_time(rig):
     assert opened_during
     # ... but not a session that is open already: it keeps commanding the rig
     assert held.query("cmd", {"cmd": "stop"}, timeout=2)["accepted"]
-    assert held.query("cmd", {"cmd": "hold"}, timeout=2)["accepted"]
+    assert held.query("cmd", {"cmd": "arm"}, timeout=2)["accepted"]
     held.close()
     time.sleep(lim.accept_timeout_ms / 1000 + 0.5)
     with d.client() as c:

@@ -290,15 +290,34 @@ def test_lifecycle_fault_needs_reset_and_commands():
     assert lc.fault(0.25, "again") is None
     assert not lc.goal_verdict().accepted and "reset" in lc.goal_verdict().reason
     assert not lc.command(0.3, "hold").accepted
-    assert lc.command(0.3, "stop").accepted and lc.mode is Mode.FAULT
     assert lc.command(0.4, "reset").accepted and lc.mode is Mode.FAULT  # until recovered
     lc.recovered(0.5)
     assert lc.mode is Mode.IDLE and lc.fault_kind is None
     assert not lc.command(0.6, "reset").accepted
     assert lc.command(0.7, "stop").accepted and lc.mode is Mode.STOPPED
     assert lc.action is Action.ZERO
-    assert lc.command(0.8, "hold").accepted and lc.mode is Mode.IDLE
+    # the stop latches: hold, reset, a goal and a job are refused until arm
+    for cmd in ("hold", "reset"):
+        v = lc.command(0.75, cmd)
+        assert not v.accepted and v.error == "stopped" and "arm" in v.reason
+    assert lc.goal_verdict().error == "stopped" and lc.job_verdict("home").error == "stopped"
+    assert lc.mode is Mode.STOPPED
+    assert lc.command(0.8, "arm").accepted and lc.mode is Mode.IDLE
+    assert lc.goal_verdict().accepted and lc.command(0.85, "arm").error == "not_stopped"
     v = lc.command(0.9, "dance")
     assert not v.accepted and v.error == "unknown_command"
     assert [t.new.value for t in lc.history] == ["idle", "moving", "fault", "idle",
                                                  "stopped", "idle"]
+
+
+def test_lifecycle_stop_in_fault_latches_through_the_reset():
+    lc = Lifecycle()
+    lc.ready(0.0)
+    lc.fault(0.2, "disconnect")
+    assert lc.command(0.3, "stop").accepted and lc.mode is Mode.FAULT
+    assert not lc.command(0.35, "arm").accepted          # a fault needs reset first
+    assert lc.command(0.4, "reset").accepted
+    lc.recovered(0.5)
+    assert lc.mode is Mode.STOPPED and not lc.outputs_enabled
+    assert lc.goal_verdict().error == "stopped"
+    assert lc.command(0.6, "arm").accepted and lc.mode is Mode.IDLE

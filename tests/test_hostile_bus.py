@@ -55,7 +55,8 @@ def ask(c, kind: str, payload: bytes) -> dict:
     assert isinstance(r.get("reason"), str) and r["reason"], r
     assert r.get("error") not in ("internal", "busy"), r     # no bug, no lost request
     if r["accepted"]:
-        # something valid got through (e.g. an empty field): put the rig back
+        # something valid got through (e.g. an empty field, a stop): put the rig back
+        c.query("cmd", {"cmd": "arm"}, timeout=10)      # refused unless a stop latched
         c.query("cmd", {"cmd": "hold"}, timeout=10)
         if kind == "field":
             SENT["field"] += 1

@@ -98,7 +98,9 @@ def test_lifecycle_jobs_and_refusals():
     lc.start_goal(3.0, 1)
     assert lc.job_verdict("jog").error == "busy"          # moving: stop or hold first
     lc.command(4.0, "stop")
-    assert lc.job_verdict("jog").accepted                 # from stopped
+    assert lc.job_verdict("jog").error == "stopped"       # the stop latches: arm first
+    lc.command(4.5, "arm")
+    assert lc.job_verdict("jog").accepted
     lc.start_job(5.0, "jog")
     lc.command(6.0, "stop")
     assert lc.mode is Mode.STOPPED

@@ -91,7 +91,7 @@ def test_driver_axes_and_defaults(cfg):
 
 
 def test_stepped_clock_moves_only_on_advance(cfg):
-    d = LoopbackDriver(cfg, clock="stepped")
+    d = LoopbackDriver(cfg, clock="stepped", command_timeout_s=0)   # no watchdog
     d.open()
     c0 = d.read().counts["shoulder"]
     d.write({"shoulder": 1.0})
@@ -101,6 +101,34 @@ def test_stepped_clock_moves_only_on_advance(cfg):
     assert r.t == pytest.approx(0.5) and r.counts["shoulder"] > c0 + 20
     with pytest.raises(InvalidConfig):
         LoopbackDriver(cfg).advance(0.1)
+
+
+@pytest.mark.parametrize("clock", ["stepped", "wall"])
+def test_amplifier_watchdog_zeroes_a_command_not_renewed(cfg, clock):
+    """No command for ``command_timeout_s``: the simulated amplifiers drop every input to
+    zero, as a real board's watchdog does (issue 14: a frozen loop must not leave its last
+    command applied); a command renewed in time keeps driving."""
+    import time
+
+    def run(renew: bool) -> float:
+        d = LoopbackDriver(cfg, clock=clock, command_timeout_s=0.1)
+        d.open()
+        c0 = d.read().counts["shoulder"]
+        for _ in range(20):                       # 0.6 s, renewed every 0.03 s or not
+            if renew or _ == 0:
+                d.write({"shoulder": 1.0})
+            if clock == "stepped":
+                d.advance(0.03)
+            else:
+                time.sleep(0.03)
+        moved = d.read().counts["shoulder"] - c0
+        assert (d.watchdog_trips > 0) is (not renew)
+        d.close()
+        return moved
+
+    renewed, frozen = run(True), run(False)
+    assert renewed > 25                            # ~0.6 s at full speed (77 counts/s)
+    assert frozen < 0.45 * renewed                 # it coasted from 0.1 s, not 0.6 s
 
 
 def test_stepped_runs_are_repeatable(cfg):
@@ -119,7 +147,7 @@ def test_stepped_runs_are_repeatable(cfg):
 def test_wall_clock_follows_real_time(cfg):
     import time
 
-    d = LoopbackDriver(cfg, clock="wall")
+    d = LoopbackDriver(cfg, clock="wall", command_timeout_s=0)    # one write, held 0.3 s
     d.open()
     r0 = d.read()
     d.write({"z": 1.0})

@@ -219,7 +219,7 @@ def test_operator_commands(rig_tls):
     with zenoh.open(rig.config("operator")) as op:
         assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
         assert rig.mode() == "stopped"
-        assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+        assert command(op, "cmd", {"cmd": "arm"})[0]["accepted"] is True
         assert rig.mode() == "idle"
         assert len(watch_state(op)) > 10
         assert command(op, "sim", {"inject": "disconnect"}) == []   # not even operators
@@ -328,7 +328,7 @@ def test_a_user_over_the_session_cap_is_cut_off_and_an_operator_still_stops(rig_
         assert len(watch_state(first, 0.3)) > 3              # the first one never was
         with zenoh.open(rig.config("operator")) as op:       # same address, another user
             assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
-            assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+            assert command(op, "cmd", {"cmd": "arm"})[0]["accepted"] is True
 
 
 def test_with_logins_the_session_cap_is_per_client_address(rig_tls):

@@ -1,4 +1,4 @@
-"""``shovel cmd stop|hold|reset|home``: a lifecycle command to the daemon."""
+"""``shovel cmd stop|arm|hold|reset|home``: a lifecycle command to the daemon."""
 
 from __future__ import annotations
 
@@ -12,13 +12,15 @@ from shovel.daemon.cli.clientargs import add_client_options, client
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "cmd", help="send stop, hold, reset or home to the daemon",
-        description="stop: outputs zero now (the route is abandoned); hold: hold the "
-                    "current position; reset: leave a fault (the driver is re-opened) or a "
-                    "stop, and hold; home: run the driver's homing (the RT100's counters "
-                    "mean nothing until then; goals are refused with not_homed), its "
-                    "progress followed with --wait.")
-    p.add_argument("command", choices=("stop", "hold", "reset", "home"))
+        "cmd", help="send stop, arm, hold, reset or home to the daemon",
+        description="stop: outputs zero now, every goal sent before it cancelled, and "
+                    "latched: goals, hold, reset and jobs are refused (code stopped) "
+                    "until arm; arm: release the stop latch and hold where the rig is; "
+                    "hold: hold the current position; reset: leave a fault (the driver is "
+                    "re-opened) and hold (stay stopped if a stop latched); home: run "
+                    "the driver's homing (the RT100's counters mean nothing until then; "
+                    "goals are refused with not_homed), its progress followed with --wait.")
+    p.add_argument("command", choices=("stop", "arm", "hold", "reset", "home"))
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="seconds to wait for the reply (default 5)")
     p.add_argument("--wait", action="store_true",

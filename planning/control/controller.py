@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from shovel.config.errors import InvalidConfig
+from shovel.config.errors import InvalidConfig, RouteTooComplex
 from shovel.config.rig import RigConfig
 from shovel.config.settings import MPCConfig
 from shovel.config.validate import number, read_table
@@ -60,6 +60,93 @@ class ControlStep:
     predicted: np.ndarray | None = None
     disturbance: dict[str, float] = field(default_factory=dict)
     detail: str = ""              # why a fallback was taken (the solver's status)
+
+
+@dataclass(frozen=True)
+class RouteSpec:
+    """What preparing a route needs of the controller (:meth:`PlaneController.route_spec`);
+    plain numbers and arrays, so the planner process can prepare routes too."""
+
+    dim: int
+    sample_step: float          # spacing of a turning route's samples (field units)
+    axis_box: np.ndarray        # (2, d) walls inside the end-stops
+    backoff: np.ndarray         # (d,) corridor tightening
+    rows: int                   # obstacle rows per corridor at most
+
+
+@dataclass(frozen=True)
+class PreparedRoute:
+    """A route ready to follow: the polyline, its corridors and the QP's obstacle rows
+    (:func:`prepare_route`, off the control loop; :meth:`PlaneController.install_route`
+    only swaps it in)."""
+
+    waypoints: np.ndarray
+    corridors: Corridors
+    rows: int
+    work: int                   # legs x obstacles the corridors cost
+
+    @property
+    def legs(self) -> int:
+        return int(self.waypoints.shape[0] - 1)
+
+
+#: legs whose corridors are computed at once (bounds the (legs, obstacles, candidates)
+#: arrays of :func:`~.corridor.route_corridors` to tens of MB)
+CORRIDOR_CHUNK_WORK = 200_000
+
+
+def prepare_route(plan: Any, spec: RouteSpec, max_work: int | None = None) -> PreparedRoute:
+    """Everything following ``plan`` needs, computed from the plan alone (pure; the planner
+    process or a worker thread runs it, never the loop): a route planned with turning
+    limits (§4.3-4.5) sampled about every two steps' travel along its smooth segments (the
+    arcs' chords stay outside the obstacles: each arc is collision-free and its chords span
+    small angles), and the corridors of every leg around ``plan.field`` (as planned, grown
+    by the margin). More than ``max_work`` legs x obstacles is :class:`RouteTooComplex`,
+    raised before the work is done."""
+    route = plan.waypoints
+    if getattr(plan, "turning", None) is not None and plan.segments:
+        from shovel.planning.coarse.turning import sample_route
+
+        route = sample_route(plan.segments, spec.sample_step, spec.dim)
+    return prepare_waypoints(route, getattr(plan, "field", None), spec, max_work)
+
+
+def prepare_waypoints(waypoints: Any, field: Any, spec: RouteSpec,
+                      max_work: int | None = None) -> PreparedRoute:
+    """The polyline ``waypoints`` ``(K, d)`` and its corridors from ``field``'s boxes
+    (:func:`prepare_route`)."""
+    d = spec.dim
+    wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
+    if wp.ndim != 2 or wp.shape[1] != d or wp.shape[0] < 1 or not np.all(np.isfinite(wp)):
+        raise InvalidConfig(f"route: waypoints must be finite, shape (K, {d})")
+    if wp.shape[0] == 1:
+        wp = np.vstack([wp, wp])
+    mins = np.zeros((0, d)) if field is None else np.asarray(field.mins, float)
+    maxs = np.zeros((0, d)) if field is None else np.asarray(field.maxs, float)
+    walls = np.asarray(spec.axis_box, float).copy()
+    if field is not None and field.bounds is not None:
+        walls = np.stack([np.maximum(walls[0], field.bounds[0]),
+                          np.minimum(walls[1], field.bounds[1])])
+    legs, n = wp.shape[0] - 1, mins.shape[0]
+    work = legs * n
+    if max_work is not None and work > max_work:
+        raise RouteTooComplex(
+            f"the route has {legs} legs (sampled every {spec.sample_step:g} along its "
+            f"turns) among {n} obstacles: {work} legs x obstacles, over [limits] "
+            f"max_route_work = {max_work}; use fewer obstacles, a smaller turning radius or "
+            f"a shorter route")
+    # no more obstacle rows than the field has obstacles: padding rows cost solve time
+    rows = min(spec.rows, n)
+    chunk = max(1, CORRIDOR_CHUNK_WORK // max(1, n))
+    parts = []
+    for i in range(0, legs, chunk):
+        j = min(legs, i + chunk)
+        parts.append(route_corridors(wp[i:j + 1], mins, maxs, walls, rows, spec.backoff,
+                                     goal_relax=j == legs))
+    corr = parts[0] if len(parts) == 1 else Corridors(
+        *(np.concatenate([getattr(c, k) for c in parts]) for k in
+          ("normals", "offsets", "obstacle")))
+    return PreparedRoute(wp, corr, rows, work)
 
 
 def mpc_settings(cfg: RigConfig, **overrides: Any) -> MPCConfig:
@@ -215,17 +302,31 @@ class PlaneController:
         """Set PIQP up for a problem shape (§5): ``rows`` obstacle half-planes per step,
         plus two walls per axis (:class:`~.mpc.PlaneMPC`'s ``rows_per_step``).
 
-        Called at start-up and by :meth:`set_route` when a field needs fewer (or more)
-        rows than the shape in use; every other step only updates vectors.
+        Called at start-up and by :meth:`install_route` when a route needs fewer (or more)
+        rows than the shape in use and none was prepared (:meth:`prepare_mpc`); every other
+        step only updates vectors.
         """
         if rows == self._rows_in_use:
             return
-        P = self.plane
-        self.mpc = PlaneMPC([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
-                             for a in P], self.settings, rows + 2 * len(P), self.step_distance,
-                            np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
-                            np.array([self.rate_max[a] for a in P]))
+        self.mpc = self._new_mpc(rows)
         self._rows_in_use = rows
+
+    def _new_mpc(self, rows: int) -> PlaneMPC:
+        P = self.plane
+        return PlaneMPC([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
+                         for a in P], self.settings, rows + 2 * len(P), self.step_distance,
+                        np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
+                        np.array([self.rate_max[a] for a in P]))
+
+    def route_spec(self) -> RouteSpec:
+        """What :func:`prepare_route` needs of this controller."""
+        return RouteSpec(len(self.plane), float(np.min(self.step_distance)) * 2.0,
+                         self.axis_box.copy(), self.backoff.copy(), int(self.obstacle_rows))
+
+    def prepare_mpc(self, rows: int) -> PlaneMPC | None:
+        """The QP for ``rows`` obstacle rows, built now (any thread: it only reads the
+        filters' matrices) if the shape in use differs, for :meth:`install_route`."""
+        return None if rows == self._rows_in_use else self._new_mpc(rows)
 
     # -- commands ------------------------------------------------------------------------
     def reset(self, counts: Mapping[str, float]) -> None:
@@ -245,40 +346,25 @@ class PlaneController:
 
     def set_plan(self, plan: Any) -> None:
         """Follow this coarse route: ``plan.waypoints`` (plane units) around the obstacles
-        of ``plan.field``, the field as planned (grown by the margin).
-
-        A route planned with turning limits (§4.3-4.5) is followed along its smooth
-        segments, sampled about every step's travel: the arcs' chords stay outside the
-        obstacles because each arc is collision-free and its chords span small angles.
-        """
-        route = plan.waypoints
-        if getattr(plan, "turning", None) is not None and plan.segments:
-            from shovel.planning.coarse.turning import sample_route
-
-            route = sample_route(plan.segments, float(np.min(self.step_distance)) * 2.0,
-                                 len(self.plane))
-        self.set_route(route, getattr(plan, "field", None))
+        of ``plan.field``, the field as planned (grown by the margin); prepared here
+        (:func:`prepare_route`: the daemon prepares off its loop and calls
+        :meth:`install_route`)."""
+        self.install_route(prepare_route(plan, self.route_spec()))
 
     def set_route(self, waypoints: Any, field: Any = None) -> None:
         """Follow the polyline ``waypoints`` ``(K, d)``; corridors from ``field``'s boxes."""
-        wp = np.atleast_2d(np.asarray(waypoints, dtype=float))
-        if wp.ndim != 2 or wp.shape[1] != len(self.plane) or wp.shape[0] < 1 or \
-                not np.all(np.isfinite(wp)):
-            raise InvalidConfig(f"route: waypoints must be finite, shape (K, {len(self.plane)})")
-        if wp.shape[0] == 1:
-            wp = np.vstack([wp, wp])
-        d = wp.shape[1]
-        mins = np.zeros((0, d)) if field is None else np.asarray(field.mins, float)
-        maxs = np.zeros((0, d)) if field is None else np.asarray(field.maxs, float)
-        walls = self.axis_box.copy()
-        if field is not None and field.bounds is not None:
-            walls = np.stack([np.maximum(walls[0], field.bounds[0]),
-                              np.minimum(walls[1], field.bounds[1])])
-        # no more obstacle rows than the field has obstacles: padding rows cost solve time
-        rows = min(self.obstacle_rows, mins.shape[0])
-        self._build_mpc(rows)
-        self.waypoints = wp
-        self.corridors = route_corridors(wp, mins, maxs, walls, rows, self.backoff)
+        self.install_route(prepare_waypoints(waypoints, field, self.route_spec()))
+
+    def install_route(self, route: PreparedRoute, mpc: PlaneMPC | None = None) -> None:
+        """Follow a prepared route: only references swapped (the loop's side), the QP
+        ``mpc`` from :meth:`prepare_mpc` taken if the route needs another shape."""
+        if route.rows != self._rows_in_use:
+            if mpc is not None and mpc.R == route.rows + 2 * len(self.plane):
+                self.mpc, self._rows_in_use = mpc, route.rows
+            else:
+                self._build_mpc(route.rows)
+        self.waypoints = route.waypoints
+        self.corridors = route.corridors
         self.leg = 0
         self.mode = "follow"
 

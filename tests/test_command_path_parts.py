@@ -1,0 +1,104 @@
+"""Issue 14's pieces without the daemon: a request is served or cancelled, never both; a
+late cycle is ``loop_stalled``; a stop cancels the goals that arrived before it; a route
+prepared off the loop is the one the controller prepared itself (tests/test_command_path.py
+tries them on the real daemon)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from test_requests import NoSolver
+
+from shovel.config.errors import RouteTooComplex
+from shovel.daemon.lifecycle import Mode
+from shovel.daemon.loop import ControlLoop, LoopRequest
+from shovel.daemon.requests import serve_requests
+from shovel.drivers.loopback import LoopbackDriver
+from shovel.planning.control import controller as ctl
+from shovel.planning.control.corridor import route_corridors
+
+
+def make_loop(cfg, **kw) -> tuple[ControlLoop, list]:
+    faults: list = []
+    loop = ControlLoop(cfg, LoopbackDriver(cfg, clock="stepped"), NoSolver(),
+                       publish_fault=faults.append, **kw)
+    loop.start()
+    return loop, faults
+
+
+def test_a_request_that_timed_out_is_cancelled_and_never_served(cfg):
+    loop, _ = make_loop(cfg)
+    # nobody serves the inbox: the poster gives up after its timeout
+    v = loop.request("cmd", timeout=0.05, cmd="stop")
+    assert not v.accepted and v.error == "timeout" and "not carried out" in v.reason
+    serve_requests(loop, 1.0)                  # the loop gets to it later: dropped
+    assert loop.mode is Mode.IDLE
+
+
+def test_a_request_taken_before_the_timeout_gets_the_loops_own_answer(cfg):
+    loop, _ = make_loop(cfg)
+    out: list = []
+    t = threading.Thread(target=lambda: out.append(loop.request("cmd", timeout=0.2,
+                                                                cmd="stop")))
+    loop.running = True
+    t.start()
+    while loop.inbox.empty():
+        time.sleep(0.001)
+    req: LoopRequest = loop.inbox.get()
+    assert req.take()                          # the loop takes it ...
+    time.sleep(0.4)                            # ... and is slow to answer: no refusal
+    assert not req.cancel() and not out
+    req.answer("the loop's answer")
+    t.join(2)
+    assert out == ["the loop's answer"]
+
+
+def test_a_cycle_that_starts_late_is_loop_stalled(cfg):
+    loop, faults = make_loop(cfg, max_late_steps=5)
+    step = loop.step
+    loop.run_cycle(0.0, 0.0)
+    loop.run_cycle(step, 4.9 * step, 4.9 * step)     # late, within the bound
+    assert loop.mode is Mode.IDLE
+    loop.run_cycle(2.0, 0.0, 2.0 - 2 * step)         # its slot was skipped: still stalled
+    assert loop.mode is Mode.FAULT and loop.lifecycle.fault_kind == "loop_stalled"
+    assert faults and b"loop_stalled" in faults[0]
+
+
+def test_a_stop_cancels_the_goals_that_arrived_before_it(cfg):
+    loop, _ = make_loop(cfg)
+    before = time.monotonic_ns()
+    req = LoopRequest("cmd", {"cmd": "stop"})
+    loop.inbox.put(req)
+    serve_requests(loop, 0.0)
+    assert req.result.accepted and loop.lifecycle.latched
+    loop.inbox.put(arm := LoopRequest("cmd", {"cmd": "arm"}))
+    serve_requests(loop, 0.1)
+    assert arm.result.accepted and loop.mode is Mode.IDLE
+    # armed again, a goal that had arrived before the stop is still cancelled ...
+    loop.inbox.put(old := LoopRequest("prepare_goal", {"arrived_ns": before}))
+    loop.inbox.put(new := LoopRequest("prepare_goal", {"arrived_ns": time.monotonic_ns()}))
+    serve_requests(loop, 0.2)
+    assert old.result["verdict"].error == "stopped"
+    assert new.result["verdict"].accepted             # ... and one sent after the arm not
+
+
+def test_a_route_prepared_in_chunks_has_the_corridors_of_one_call(cfg, monkeypatch):
+    c = ctl.PlaneController(cfg)
+    spec = c.route_spec()
+    rng = np.random.default_rng(4)
+    wp = np.cumsum(rng.normal(0, 1, (400, 2)), axis=0) + [0, 400]
+    mins = rng.uniform([-30, 100], [30, 700], (30, 2))
+    field = type("F", (), {"mins": mins, "maxs": mins + 1.0, "bounds": None})()
+    monkeypatch.setattr(ctl, "CORRIDOR_CHUNK_WORK", 30 * 37)     # 37 legs a chunk
+    route = ctl.prepare_waypoints(wp, field, spec)
+    whole = route_corridors(wp, field.mins, field.maxs, spec.axis_box, 8, spec.backoff)
+    assert route.rows == 8 and route.work == 399 * 30
+    for k in ("normals", "offsets", "obstacle"):
+        assert np.array_equal(getattr(route.corridors, k), getattr(whole, k)), k
+    with pytest.raises(RouteTooComplex, match="max_route_work"):
+        ctl.prepare_waypoints(wp, field, spec, max_work=399 * 30 - 1)
+    c.install_route(route, c.prepare_mpc(route.rows))
+    assert c.mode == "follow" and c.corridors is route.corridors
