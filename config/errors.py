@@ -318,6 +318,13 @@ class InvalidGoal(DaemonError):
     code = "invalid_goal"
 
 
+class FieldMismatch(DaemonError):
+    """A goal that carries a field other than the daemon's active one, without asking to
+    replace it (``replace_field``)."""
+
+    code = "field_mismatch"
+
+
 class StartupFailed(DaemonError):
     """The daemon could not start (driver, log folder, bus)."""
 

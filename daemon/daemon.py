@@ -26,7 +26,13 @@ from shovel.config.errors import InvalidConfig, ShovelError, StartupFailed
 from shovel.config.rig import RigConfig
 from shovel.config.settings import BusConfig, DaemonConfig, LogConfig
 from shovel.daemon.bus import DEFAULT_ENDPOINT, DaemonBus, TransportLimits, decode_json
-from shovel.daemon.goals import PlannerProcess, check_target, parse_goal_request, plane_travel
+from shovel.daemon.goals import (
+    PlannerProcess,
+    check_target,
+    join_moving,
+    parse_goal_request,
+    plane_travel,
+)
 from shovel.daemon.jobs import entry_field, parse_job_request, rig_for_driver
 from shovel.daemon.lifecycle import JOBS, Lifecycle, Verdict
 from shovel.daemon.logger import McapLogger
@@ -240,6 +246,12 @@ class Daemon:
                                      "plane": list(self.cfg.plane),
                                      "units": [self.cfg.axes[a].units for a in self.cfg.plane],
                                      "step": self.cfg.step})
+            from shovel.daemon.requests import install_field
+            from shovel.planning.coarse.field import field_digest
+
+            install_field(loop, self.field, {"name": self.field.name,
+                                             "digest": field_digest(self.field)},
+                          {"field": self.field.to_json()})
             try:
                 loop.start()
             except ShovelError as e:
@@ -342,78 +354,124 @@ class Daemon:
         return out
 
     def _goal(self, obj: Any) -> dict:
+        """A goal (module docs/daemon.md "The command path"): checked, planned on the active
+        field (or, with ``replace_field``, on the field it carries, made the active one as
+        by ``shovel/R/field`` first), prepared off the loop, swapped in."""
         goal_id = next(self._goal_ids)
         arrived = self.bus.current_arrival() if self.bus is not None else None
         arrived = time.monotonic_ns() if arrived is None else arrived
         t0 = time.monotonic()
         request = obj if not isinstance(obj, dict) or "field" not in obj or \
             not isinstance(obj.get("field"), dict) else {**obj, "field": "<inline>"}
+
+        def refuse(v: Verdict, **extra: Any) -> dict:
+            reply = self._verdict(v, id=goal_id, **extra)
+            self._log_goal({"id": goal_id, "event": "rejected", "request": request, **reply})
+            return reply
+
         try:
             req = parse_goal_request(obj, len(self.cfg.plane), self._field_dirs,
                                      self.s.max_obstacles)
-            field = req.field if req.field is not None else self.loop.field
-            check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
+            if req.field is not None:
+                replaced = self._goal_field(req)
+                if replaced is not None and not replaced["accepted"]:
+                    return refuse(Verdict(False, f"the goal's field was not made the active "
+                                          f"one: {replaced['reason']}",
+                                          replaced.get("error")))
             prep = self.loop.request("prepare_goal", arrived_ns=arrived)
             if isinstance(prep, Verdict):     # not answered (timeout): not carried out
                 prep = {"verdict": prep}
             if not prep["verdict"].accepted:
-                reply = self._verdict(prep["verdict"], id=goal_id)
-                self._log_goal({"id": goal_id, "event": "rejected", "request": request,
-                                **reply})
-                return reply
-            start = prep["start"]
+                return refuse(prep["verdict"])
+            start, field = prep["start"], prep["field"]
+            check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
+            spec = self.controller.route_spec()
             plan, route = self.planner.plan_route(
-                                     self.controller.route_spec(),
-                                     self.cfg.limits.max_route_work,
-                                     field=entry_field(field, start, self._travel),
-                                     start=np.asarray(start).tolist(),
-                                     goal=req.target.tolist(),
-                                     margin=self.s.daemon.margin,
-                                     radius=self.s.daemon.radius if req.radius is None
-                                     else req.radius,
-                                     turn=req.turn or self.s.daemon.turn, count_unpruned=False,
-                                     axis_limits=space_of(len(self.cfg.plane)).axis_limits(
-                                         self.cfg))
+                spec, self.cfg.limits.max_route_work,
+                field=entry_field(field, start, self._travel),
+                start=np.asarray(start).tolist(), goal=req.target.tolist(),
+                margin=self.s.daemon.margin,
+                radius=self.s.daemon.radius if req.radius is None else req.radius,
+                turn=req.turn or self.s.daemon.turn, count_unpruned=False,
+                axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
+            if prep.get("moving"):           # the move went on meanwhile: join it
+                snap = self.loop.request("snapshot")
+                if isinstance(snap, Verdict):
+                    return refuse(snap)
+                route = join_moving(plan, route, snap["plane"], spec)
             # the QP for the route's shape, built here if it differs (never on the loop)
             mpc = self.controller.prepare_mpc(route.rows)
             v = self.loop.request("start_goal", goal_id=goal_id, plan=plan,
-                                  target=req.target, field=field, start=start,
-                                  arrived_ns=arrived, route=route, mpc=mpc)
+                                  target=req.target, start=start, arrived_ns=arrived,
+                                  route=route, mpc=mpc, field_version=prep["field_version"],
+                                  joined=bool(prep.get("moving")))
             if not v.accepted:
-                reply = self._verdict(v, id=goal_id)
-                self._log_goal({"id": goal_id, "event": "rejected", "request": request,
-                                **reply})
-                return reply
+                return refuse(v)
         except ShovelError as e:
-            reply = {"accepted": False, "error": e.code, "reason": e.message, "id": goal_id}
-            self._log_goal({"id": goal_id, "event": "rejected", "request": request, **reply})
-            return reply
+            return refuse(Verdict(False, e.message, e.code))
         plan_json = plan.to_json()
         plan_json.pop("ok", None)
         planning_ms = (time.monotonic() - t0) * 1e3
+        fid = dict(prep.get("field_id") or {"name": field.name,
+                                             "version": prep["field_version"]})
         self.logger.log("/plan", {"id": goal_id, **plan_json, "planning_ms": planning_ms,
-                                  "field": field.to_json(),
+                                  "field": field.to_json(), "field_id": fid,
                                   "start": np.asarray(start).tolist()})
         reply = {"accepted": True, "id": goal_id, "planning_ms": planning_ms,
                  "reason": f"planned: {len(plan.waypoints)} waypoints, length "
                            f"{plan.length:.6g}, from "
-                           f"({', '.join(f'{v:g}' for v in start)})",
-                 "plan": plan_json}
+                           f"({', '.join(f'{v:g}' for v in start)}), on field "
+                           f"{field.name!r} version {prep['field_version']}",
+                 "plan": plan_json, "field": fid}
         self._log_goal({"id": goal_id, "event": "accepted", "request": request,
                         "target": req.target.tolist(), "start": np.asarray(start).tolist(),
-                        "accepted": True, "reason": reply["reason"]})
+                        "accepted": True, "reason": reply["reason"], "field": fid})
         return reply
 
+    def _goal_field(self, req: Any) -> dict | None:
+        """A goal's own field: None if it is the active one; else the reply of replacing
+        the active field with it (``replace_field``), or :class:`FieldMismatch`."""
+        from shovel.config.errors import FieldMismatch
+        from shovel.planning.coarse.field import field_digest
+
+        active = self.loop.field_id or {}
+        digest = field_digest(req.field)
+        if digest == active.get("digest"):
+            return None
+        if not req.replace_field:
+            raise FieldMismatch(
+                f"the goal carries field {req.field.name!r} ({digest[:12]}), not the active "
+                f"field {active.get('name')!r} version {active.get('version')} "
+                f"({str(active.get('digest'))[:12]}): leave the field out to plan on the "
+                f"active one, or ask to replace it (replace_field: true; shovel goal "
+                f"--field F --replace-field)")
+        return self._replace_field(req.field, digest)
+
     def _field(self, obj: Any) -> dict:
-        from shovel.config.errors import InvalidField, StartInObstacle
-        from shovel.planning.coarse.field import first_obstacle_containing, parse_field
+        from shovel.planning.coarse.field import parse_field
 
         try:
             field = parse_field(obj, source="field request", max_obstacles=self.s.max_obstacles)
+        except ShovelError as e:
+            reply = {"accepted": False, "error": e.code, "reason": e.message}
+            self._log_goal({"id": None, "event": "field", **reply})
+            return reply
+        return self._replace_field(field)
+
+    def _replace_field(self, field: Any, digest: str | None = None) -> dict:
+        """The checks and the reply of ``shovel/R/field`` for a parsed field: its
+        dimension, the rig's position outside its (grown) obstacles; then it is the active
+        field, its next version logged whole on ``/field``."""
+        from shovel.config.errors import InvalidField, StartInObstacle
+        from shovel.planning.coarse.field import field_digest, first_obstacle_containing
+
+        try:
             if field.dim != len(self.cfg.plane):
                 raise InvalidField(f"the field is {field.dim}-D, the rig's plane "
                                    f"{len(self.cfg.plane)}-D")
             snap = self.loop.request("snapshot")
+            if isinstance(snap, Verdict):
+                return self._verdict(snap)
             here = snap["hold"] if snap["hold"] is not None else snap["plane"]
             grown = field.grown(self.s.daemon.margin)
             k = first_obstacle_containing(grown, here)
@@ -424,10 +482,19 @@ class Daemon:
             reply = {"accepted": False, "error": e.code, "reason": e.message}
             self._log_goal({"id": None, "event": "field", **reply})
             return reply
-        v = self.loop.request("set_field", field=field)
+        from shovel.daemon.jsonio import encode
+
+        ident = {"name": field.name, "digest": digest or field_digest(field)}
+        as_json = field.to_json()
+        # the /field record, encoded here for the version it will have (set_field refuses
+        # it if another replacement came first)
+        record = encode({**ident, "version": snap["field_version"] + 1, "field": as_json})
+        v = self.loop.request("set_field", field=field, ident=ident, record=record,
+                              expect_version=snap["field_version"])
         self._log_goal({"id": None, "event": "field", "accepted": v.accepted,
-                        "reason": v.reason, "field": field.to_json()})
-        return self._verdict(v, field=field.name)
+                        "reason": v.reason, "field": as_json})
+        fid = dict(self.loop.field_id) if v.accepted and self.loop.field_id else None
+        return self._verdict(v, field=field.name, **({"field_id": fid} if fid else {}))
 
     def _cmd(self, obj: Any) -> dict:
         if isinstance(obj, dict) and isinstance(obj.get("cmd"), str) and obj["cmd"] in JOBS:

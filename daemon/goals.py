@@ -46,7 +46,7 @@ from shovel.config.errors import (
 )
 from shovel.config.validate import positive
 
-GOAL_KEYS = {"target", "field", "radius", "turn"}
+GOAL_KEYS = {"target", "field", "radius", "turn", "replace_field"}
 TURNS = ("circle", "ellipse")
 FIELD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 
@@ -54,9 +54,10 @@ FIELD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 @dataclass
 class GoalRequest:
     target: np.ndarray
-    field: Any            # a Field, or None: keep the daemon's current field
+    field: Any            # a Field, or None: the daemon's active field
     radius: float | None  # None: the configured default
     turn: str | None
+    replace_field: bool = False   # make ``field`` the active one (as shovel/R/field)
 
 
 def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
@@ -108,7 +109,12 @@ def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
     turn = obj.get("turn")
     if turn is not None and turn not in TURNS:
         raise InvalidGoal(f"turn must be one of {', '.join(TURNS)}")
-    return GoalRequest(target, field, radius, turn)
+    replace = obj.get("replace_field", False)
+    if not isinstance(replace, bool):
+        raise InvalidGoal("replace_field must be true or false")
+    if replace and field is None:
+        raise InvalidGoal("replace_field needs a field")
+    return GoalRequest(target, field, radius, turn, replace)
 
 
 def plane_travel(cfg) -> np.ndarray:
@@ -139,6 +145,32 @@ def check_target(field, target: np.ndarray, travel: np.ndarray, margin: float,
         extra = f" (grown by margin {margin:g})" if margin > 0 else ""
         raise GoalInObstacle(f"target ({', '.join(f'{v:g}' for v in target)}) lies inside "
                              f"obstacle {k}{extra} of field {field.name!r}")
+
+
+def join_moving(plan: Any, route: Any, here: Any, spec: Any) -> Any:
+    """A route planned from where a moving rig was (``plan.waypoints[0]``), joined to where
+    it is now (``here``, it moved on meanwhile): the segment back to the plan's start,
+    checked clear of the field as planned, and its corridor put before the route's (off
+    the loop; the loop then checks the rig is still in that first corridor). The rig came
+    from the plan's start along its old route, so the segment usually retraces it.
+    :class:`~shovel.config.errors.NoPath` if the segment is blocked (the move goes on)."""
+    from shovel.config.errors import NoPath
+    from shovel.planning.coarse.visibility import segments_clear
+    from shovel.planning.control.controller import PreparedRoute, prepare_waypoints
+    from shovel.planning.control.corridor import Corridors
+
+    here = np.asarray(here, dtype=float)
+    p0 = np.asarray(plan.waypoints[0], dtype=float)
+    if not bool(segments_clear(here[None, :], p0[None, :], plan.field,
+                               check_bounds=False)[0]):
+        raise NoPath("the rig moved on while the goal was planned and the way back to where "
+                     "its plan starts is not clear; send the goal again")
+    link = prepare_waypoints(np.stack([here, p0]), plan.field, spec)
+    c, r = link.corridors, route.corridors
+    joined = Corridors(*(np.concatenate([getattr(c, k), getattr(r, k)])
+                         for k in ("normals", "offsets", "obstacle")))
+    return PreparedRoute(np.vstack([here[None, :], route.waypoints]), joined, route.rows,
+                         route.work + link.work)
 
 
 # -- the planner process -----------------------------------------------------------------

@@ -106,6 +106,16 @@ SCHEMAS: dict[str, dict] = {
             "field": {"type": "object"},
         },
     },
+    "/field": {
+        "title": "shovel.Field",
+        "description": "The active field, whole, at start-up and at each change: its name, "
+                       "digest (sha256 of its canonical JSON) and version (+1 a change).",
+        "type": "object",
+        "properties": {
+            "name": {"type": ["string", "null"]}, "digest": {"type": ["string", "null"]},
+            "version": {"type": "integer"}, "field": {"type": "object"},
+        },
+    },
     "/fault": {
         "title": "shovel.Fault",
         "description": "A fault record (also published on shovel/R/fault).",
@@ -141,9 +151,10 @@ SCHEMAS: dict[str, dict] = {
     },
 }
 TOPICS = tuple(SCHEMAS)
-#: the loop's and the logger's own topics; any other (a request's: ``/goal``, ``/plan``, ...)
+#: the loop's and the logger's own topics (and the active field's: rare, never crowded out);
+#: any other (a request's: ``/goal``, ``/plan``, ...)
 #: may fill at most :data:`REQUEST_SHARE` of the queue, so requests never crowd out a cycle
-LOOP_TOPICS = frozenset({"/state", "/command", "/timing", "/fault", "/log"})
+LOOP_TOPICS = frozenset({"/state", "/command", "/timing", "/fault", "/log", "/field"})
 REQUEST_SHARE = 0.5
 #: bytes of a refused request quoted in its digest
 HEAD_BYTES = 64

@@ -99,6 +99,27 @@ def _field_of(by: dict[str, list[dict]]) -> dict | None:
     return None
 
 
+def plans_by_field(by: dict[str, list[dict]]) -> list[tuple[dict | None, str, list[dict]]]:
+    """The logged plans grouped by the field each was planned on, in log order:
+    ``[(field JSON, label, [plans])]``. A plan's field is its ``field_id`` (name, digest,
+    version) and the field it carries; a log without plans gives its start-up field."""
+    groups: dict[Any, tuple[dict | None, str, list[dict]]] = {}
+    for p in by.get("/plan", []):
+        fid = p.get("field_id") if isinstance(p.get("field_id"), dict) else {}
+        f = p.get("field") if isinstance(p.get("field"), dict) else None
+        key = (fid.get("digest"), fid.get("version")) if fid else \
+            repr(sorted((f or {}).items()))
+        if key not in groups:
+            name = fid.get("name") or (f or {}).get("name") or "?"
+            label = f"{name} v{fid['version']}" if fid.get("version") is not None else name
+            groups[key] = (f, label, [])
+        groups[key][2].append(p)
+    if not groups:
+        f = _field_of(by)
+        return [(f, (f or {}).get("name", "field"), [])] if f else []
+    return list(groups.values())
+
+
 def _plane_labels(by: dict[str, list[dict]], dim: int) -> list[str]:
     for e in by.get("/log", []):
         if e.get("event") == "started" and isinstance(e.get("plane"), list):
@@ -139,20 +160,26 @@ def plot_log(contents: LogContents, out: str | Path, title: str = "") -> Path:
     fig = plt.figure(figsize=(13, 9), constrained_layout=True)
     gs = fig.add_gridspec(3, 2, width_ratios=[1.1, 1])
     ax_f = fig.add_subplot(gs[:, 0])
-    field = _field_of(by)
-    if field:
-        for ob in field.get("obstacles", []):
+    # each move over the field it was planned on: one colour per field version
+    groups = plans_by_field(by)
+    colours = ["tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
+    for k, (field, label, plans) in enumerate(groups):
+        colour = colours[k % len(colours)] if len(groups) > 1 else "0.55"
+        for j, ob in enumerate((field or {}).get("obstacles", [])):
             (x0, y0), (x1, y1) = ob["min"][:2], ob["max"][:2]
-            ax_f.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color="0.55", alpha=0.7))
-        if field.get("bounds"):
+            ax_f.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=colour,
+                                     alpha=0.7 if len(groups) == 1 else 0.35,
+                                     label=f"field {label}" if j == 0 else None))
+        if (field or {}).get("bounds"):
             b = field["bounds"]
             ax_f.add_patch(Rectangle((b[0], b[1]), b[2] - b[0], b[3] - b[1], fill=False,
-                                     ls="--", color="0.3"))
-    for p in by.get("/plan", []):
-        wp = np.asarray(p.get("waypoints", []), dtype=float)
-        if wp.size:
-            ax_f.plot(wp[:, 0], wp[:, 1], "o--", color="tab:orange", ms=4, lw=1,
-                      label=f"plan {p.get('id')}")
+                                     ls="--", color="0.3" if len(groups) == 1 else colour))
+        for p in plans:
+            wp = np.asarray(p.get("waypoints", []), dtype=float)
+            if wp.size:
+                ax_f.plot(wp[:, 0], wp[:, 1], "o--", ms=4, lw=1,
+                          color="tab:orange" if len(groups) == 1 else colour,
+                          label=f"plan {p.get('id')} (field {label})")
     moving = np.array([m in ("moving", "arrived") for m in modes])
     ax_f.plot(plane[:, 0], plane[:, 1], color="0.6", lw=0.8, label="position")
     if moving.any():

@@ -312,7 +312,9 @@ class ControlLoop:
         self.goal: dict | None = None
         self.job = None                    # the driver's homing or jog in progress
         self.job_state: dict | None = None  # its progress (the state's "job"), kept after it
-        self.field = None
+        self.field = None                  # the one active field (requests.install_field)
+        self.field_version = 0             # +1 at each change
+        self.field_id: dict | None = None  # its name, digest and version, in every state
         self.faults = 0
         self.lateness = Percentiles()
         self.compute = Percentiles()
@@ -649,6 +651,7 @@ class ControlLoop:
                 "hold": self.hold_point.tolist() if self.hold_point is not None else None,
                 "faults": self.faults, "fault": self.lifecycle.fault_kind,
                 "homed": self.lifecycle.homed, "job": self.job_state,
+                "field": self.field_id,
                 "log_lag_ms": _ms(self.log_lag()) if self.log_lag is not None else None}
 
     def healthy(self) -> bool:

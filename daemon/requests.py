@@ -127,57 +127,98 @@ def abandon_goal(loop: ControlLoop, why: str) -> None:
 
 # -- goals and the field ----------------------------------------------------------------
 def prepare_goal(loop: ControlLoop, t: float, arrived_ns: int | None = None) -> dict:
-    """Hold still for the planner; return where the plan must start."""
+    """Whether a goal may be planned now, where its plan must start and on which field:
+    ``{"verdict", "start", "moving", "field", "field_version", "field_id"}``. Nothing
+    changes here: a move in progress goes on while the goal is planned (and after, if it
+    is refused)."""
     lc = loop.lifecycle
     v = goal_cancelled(loop, arrived_ns) or lc.goal_verdict()
     if not v.accepted:
         return {"verdict": v}
-    if lc.mode is Mode.MOVING:
-        lc.command(t, "hold")
-        abandon_goal(loop, "new goal")
-        loop._hold_at(loop.plane)
-    elif lc.mode is Mode.STOPPED:
-        loop.hold_point = loop._measured_plane()
-    return {"verdict": v, "start": loop.hold_point.copy()}
+    moving = lc.mode is Mode.MOVING
+    start = loop.plane.copy() if moving or loop.hold_point is None else loop.hold_point.copy()
+    return {"verdict": v, "start": start, "moving": moving, "field": loop.field,
+            "field_version": loop.field_version, "field_id": loop.field_id}
 
 
 def start_goal(loop: ControlLoop, t: float, goal_id: int, plan: Any, target: Any,
-               field: Any = None, start: Any = None, arrived_ns: int | None = None,
-               route: Any = None, mpc: Any = None) -> Verdict:
+               start: Any = None, arrived_ns: int | None = None,
+               route: Any = None, mpc: Any = None, field_version: int | None = None,
+               joined: bool = False) -> Verdict:
     """Follow ``plan`` to ``target`` (refused if the rig moved since :func:`prepare_goal`
     gave ``start``, or a stop or fault came after the goal arrived). ``route`` is the plan
     prepared off the loop (:func:`~shovel.planning.control.controller.prepare_route`) and
     ``mpc`` its QP if the shape changes: the loop only swaps them in. Without ``route``
-    (tests) the plan is prepared here."""
+    (tests) the plan is prepared here.
+
+    A plan made on another field version than the active one is refused
+    (``field_changed``). A goal planned while the rig moved has a ``joined`` route
+    (:func:`~shovel.daemon.goals.join_moving`, off the loop: first the segment from where
+    the rig was after planning back to the plan's start); refused (``superseded``) if the
+    rig has left that first corridor since. A refusal leaves the move in progress going."""
     lc = loop.lifecycle
     cancelled = goal_cancelled(loop, arrived_ns)
     if cancelled is not None:
         return cancelled
-    if start is not None and loop.hold_point is not None and \
-            not np.allclose(loop.hold_point, start):
+    if field_version is not None and field_version != loop.field_version:
+        return Verdict(False, f"the field changed while the goal was planned (version "
+                       f"{field_version} -> {loop.field_version}): send the goal again",
+                       "field_changed")
+    if joined and route is not None:
+        if lc.mode is not Mode.MOVING or not bool(route.corridors.contains(0, loop.plane)[0]):
+            return Verdict(False, "the rig left the stretch of its route the goal was "
+                           "joined to while it was planned; send the goal again",
+                           "superseded")
+    elif start is not None and loop.hold_point is not None and \
+            lc.mode is not Mode.MOVING and not np.allclose(loop.hold_point, start):
         return Verdict(False, "the rig moved while the goal was planned (another goal or "
                        "command came in between); send the goal again", "superseded")
+    elif start is not None and lc.mode is Mode.MOVING:
+        return Verdict(False, "a move started while the goal was planned; send the goal "
+                       "again", "superseded")
     before = lc.mode
     v = lc.start_goal(t, goal_id)
     if not v.accepted:
         return v
-    if before is Mode.STOPPED:
-        loop.controller.reset(dict(loop.counts))
-    if field is not None:
-        loop.field = field
+    if before is Mode.MOVING:
+        abandon_goal(loop, "new goal")
     if route is not None:
         loop.controller.install_route(route, mpc)
     else:
         loop.controller.set_plan(plan)
-    loop.progress.start(plan.waypoints, t)
+    loop.progress.start(np.vstack([route.waypoints[:1], plan.waypoints]) if joined
+                        else plan.waypoints, t)
     loop.goal = {"id": goal_id, "target": [float(x) for x in target], "status": "moving",
                  "length": float(plan.length)}
     return v
 
 
-def set_field(loop: ControlLoop, t: float, field: Any) -> Verdict:
-    """Replace the obstacle field; a move planned on the old one is abandoned."""
+def install_field(loop: ControlLoop, field: Any, ident: dict | None = None,
+                  record: dict | bytes | None = None) -> dict:
+    """Make ``field`` the one active field, its version the next; its identity (``ident``:
+    name and digest, computed off the loop) goes into every state and ``record`` on the
+    ``/field`` topic: its whole JSON, encoded off the loop (bytes, made for this version:
+    :func:`set_field`'s ``expect_version``) or a dict (at start-up)."""
     loop.field = field
+    loop.field_version += 1
+    loop.field_id = {**(ident or {"name": getattr(field, "name", None), "digest": None}),
+                     "version": loop.field_version}
+    if loop.log is not None:
+        loop.log("/field", record if isinstance(record, bytes) else
+                 {**(record or {}), **loop.field_id}, time.time_ns())
+    return loop.field_id
+
+
+def set_field(loop: ControlLoop, t: float, field: Any, ident: dict | None = None,
+              record: dict | bytes | None = None,
+              expect_version: int | None = None) -> Verdict:
+    """Replace the obstacle field (:func:`install_field`); a move planned on the old one is
+    abandoned. With ``expect_version``, refused if the active field is not that version any
+    more (another replacement came in between)."""
+    if expect_version is not None and expect_version != loop.field_version:
+        return Verdict(False, f"the field was replaced meanwhile (version {expect_version} "
+                       f"-> {loop.field_version}); send it again", "field_changed")
+    install_field(loop, field, ident, record)
     if loop.lifecycle.mode is Mode.MOVING:
         loop.lifecycle.command(t, "hold")
         abandon_goal(loop, "field replaced")
@@ -190,7 +231,8 @@ def set_field(loop: ControlLoop, t: float, field: Any) -> Verdict:
 def snapshot(loop: ControlLoop, t: float) -> dict:
     """Mode, hold point, plane position and field, as the loop has them now."""
     return {"mode": loop.lifecycle.mode, "hold": None if loop.hold_point is None
-            else loop.hold_point.copy(), "plane": loop.plane.copy(), "field": loop.field}
+            else loop.hold_point.copy(), "plane": loop.plane.copy(), "field": loop.field,
+            "field_version": loop.field_version, "field_id": loop.field_id}
 
 
 # -- fault injection (the loopback rig) -------------------------------------------------

@@ -137,7 +137,8 @@ def far_target(s: dict) -> list[float]:
 def start_move(client, rec: Recorder) -> dict:
     """Send a goal across the field and return the first state where the rig is moving."""
     here = rec.last()
-    r = client.query("goal", {"target": far_target(here), "field": FIELD}, timeout=30)
+    r = client.query("goal", {"target": far_target(here), "field": FIELD,
+                              "replace_field": True}, timeout=30)
     assert r.get("accepted"), r
     return rec.wait(moving, 10, "moving state")
 

@@ -15,6 +15,8 @@ the next one expects it); the last test stops it and reads its log.
 from __future__ import annotations
 
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -23,6 +25,7 @@ import pytest
 from rig_watch import ACROSS, FIELD, UNRELATED_MISSES, Recorder, log_records, running_rig
 
 from shovel.config.rig import load_config
+from shovel.planning.coarse.field import field_digest, parse_field
 
 pytestmark = [pytest.mark.slow, pytest.mark.e2e]   # the real daemon in a subprocess
 
@@ -169,6 +172,88 @@ def test_a_route_over_the_work_bound_is_refused_with_its_reason(rig):
     assert c.query("field", FIELD)["accepted"]
 
 
+# -- 4: one named world model ------------------------------------------------------------
+def field_id(rec: Recorder) -> dict:
+    f = rec.last()["field"]
+    assert set(f) == {"name", "digest", "version"} and len(f["digest"]) == 64, f
+    return f
+
+
+def test_every_state_names_the_active_field(rig):
+    d, c, rec = rig
+    before = field_id(rec)
+    assert before["name"] == FIELD["name"]
+    assert before["digest"] == field_digest(parse_field(FIELD))
+    r = c.query("field", FIELD)                       # the same field again: a new version
+    assert r["accepted"] and r["field_id"]["version"] == before["version"] + 1, r
+    assert field_id(rec) == {**before, "version": before["version"] + 1}
+
+
+def test_a_goal_with_another_field_is_refused_unless_it_replaces_it(rig):
+    d, c, rec = rig
+    before = field_id(rec)
+    other = {**FIELD, "name": "fault-test-2",
+             "obstacles": FIELD["obstacles"] + [{"min": [-20, 600], "max": [-18, 700]}]}
+    r = c.query("goal", {"target": BACK, "field": other}, timeout=30)
+    assert not r["accepted"] and r["error"] == "field_mismatch", r
+    assert "replace_field" in r["reason"] and FIELD["name"] in r["reason"]
+    assert field_id(rec) == before and rec.last()["mode"] == "idle"
+    # a replacement refused by the field's own checks refuses the goal before planning
+    inside = {**other, "obstacles": [{"min": [p - 1 for p in rec.last()["plane"]],
+                                      "max": [p + 1 for p in rec.last()["plane"]]}]}
+    r = c.query("goal", {"target": BACK, "field": inside, "replace_field": True}, timeout=30)
+    assert not r["accepted"] and r["error"] == "start_in_obstacle", r
+    assert field_id(rec) == before
+    # asked to replace: the checks and reply of shovel/R/field, then planned on it
+    r = c.query("goal", {"target": BACK, "field": other, "replace_field": True}, timeout=30)
+    assert r["accepted"] and r["field"]["name"] == "fault-test-2", r
+    now = field_id(rec)
+    assert now["version"] == before["version"] + 1 and now["name"] == "fault-test-2"
+    # ... and it stays the active field, said so in every reply and state
+    r = c.query("goal", {"target": ACROSS}, timeout=30)
+    assert r["accepted"] and r["field"] == now, r
+    assert c.query("cmd", {"cmd": "hold"})["accepted"]
+    assert c.query("field", FIELD)["accepted"]
+
+
+def test_a_plan_made_on_an_older_field_is_refused_when_it_arrives(rig):
+    d, c, rec = rig
+    assert c.query("field", maze())["accepted"]
+    replies: list = []
+    t = query_at(c, "goal", MAZE_GOAL, replies)
+    time.sleep(0.3)                                  # being planned on the maze
+    newer = maze(extra=41)
+    assert c.query("field", newer)["accepted"]       # replaced meanwhile
+    t.join(60)
+    (r, _), = replies
+    assert not r["accepted"] and r["error"] == "field_changed", r
+    assert field_id(rec)["digest"] == field_digest(parse_field(newer))
+    assert all(s["mode"] == "idle" for s in rec.during(0.5))
+    assert c.query("field", FIELD)["accepted"]
+
+
+# -- 6: a goal refused after planning leaves the move going -------------------------------
+def test_a_goal_refused_after_planning_leaves_the_move_going(rig):
+    d, c, rec = rig
+    here = rec.last()["plane"]
+    target = BACK if here[0] > 0 else ACROSS
+    moving = moving_to(c, rec, target)
+    goal = moving["goal"]["id"]
+    # across the block again, with a turning radius nothing fits: refused after planning
+    blocked = ACROSS if here[0] < 4 else BACK          # the block (x 4 .. 8) in between
+    r = c.query("goal", {"target": blocked, "radius": 60.0}, timeout=30)
+    assert not r["accepted"] and r["error"] == "no_path", r
+    states = rec.during(1.0)
+    assert all(s["mode"] == "moving" and s["goal"]["id"] == goal for s in states)
+    # a goal accepted mid-move takes over from where the rig is by then
+    near = [states[-1]["plane"][0] + (1.5 if target[0] > 0 else -1.5), 420.65]
+    r = c.query("goal", {"target": near}, timeout=30)
+    assert r["accepted"], r
+    s = rec.wait(lambda s: s["mode"] in ("arrived", "fault"), 30, "the new goal's arrival")
+    assert s["mode"] == "arrived" and s["goal"]["id"] == r["id"], s
+    assert np.allclose(s["plane"], near, atol=0.5), s["plane"]
+
+
 # -- 2: refused means not carried out ----------------------------------------------------
 def test_a_request_refused_for_a_timeout_is_never_carried_out(rig):
     d, c, rec = rig
@@ -211,10 +296,27 @@ def test_the_log_tells_it(rig):
     """Runs last: stop the daemon, then read the log: the cancelled request, the stall."""
     d, c, rec = rig
     assert d.terminate() == 0
-    msgs, finalized = log_records(d.log_dir, {"/log", "/fault", "/goal"})
+    msgs, finalized = log_records(d.log_dir, {"/log", "/fault", "/goal", "/field"})
     assert all(finalized)
     logs = [m.data for m in msgs if m.topic == "/log"]
     assert any(x.get("event") == "request_cancelled" and x.get("kind") == "prepare_goal"
                for x in logs)
     faults = [m.data for m in msgs if m.topic == "/fault"]
     assert sum(x["kind"] == "loop_stalled" for x in faults) >= 2
+    # every field change is logged whole with its identity; every plan names its field
+    fields = [m.data for m in msgs if m.topic == "/field"]
+    versions = [f["version"] for f in fields]
+    assert versions == list(range(1, len(versions) + 1)) and len(versions) >= 8
+    assert all(f["digest"] == field_digest(parse_field(f["field"])) for f in fields)
+    plans = [m.data for m in log_records(d.log_dir, {"/plan"})[0]]
+    assert plans and all(p["field_id"]["version"] in versions for p in plans)
+    # and `shovel log plot` draws each move over the field it was planned on
+    from shovel.daemon.logview import plans_by_field
+
+    by = {"/plan": plans}
+    groups = plans_by_field(by)
+    assert len(groups) >= 2 and sum(len(g[2]) for g in groups) == len(plans)
+    out = subprocess.run([sys.executable, "-m", "shovel.daemon", "log", "plot",
+                          str(d.log_paths()[0]), str(d.log_dir / "plot.png")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and (d.log_dir / "plot.png").stat().st_size > 10_000, out

@@ -86,7 +86,8 @@ def test_sigkilled_daemon_leaves_no_planner_behind_even_mid_plan(tmp_path):
             here = Recorder(c).last()["plane"]
             c.session.get(c.keys.goal, lambda r: None, timeout=60,
                           payload=json.dumps({"target": [29.5, 740.0], "radius": 0.5,
-                                              "field": maze(here)}).encode())
+                                              "field": maze(here),
+                                              "replace_field": True}).encode())
             # the planner is at work: its CPU time grows
             ticks = int(Path(f"/proc/{planner[0]}/stat").read_text().rsplit(")", 1)[1]
                         .split()[11])

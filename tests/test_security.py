@@ -265,7 +265,8 @@ def test_mtls_certificate_is_the_identity(rig_mtls, pki):
             assert command(s, "goal", {"target": ACROSS, "field": FIELD}) == []
     assert rig.mode() == "idle"
     with zenoh.open(rig.config("operator")) as op:
-        r = command(op, "goal", {"target": ACROSS, "field": FIELD}, timeout=30)
+        r = command(op, "goal", {"target": ACROSS, "field": FIELD, "replace_field": True},
+                    timeout=30)
         assert r and r[0]["accepted"] is True, r
         assert alive(op) == 1
         assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True

@@ -22,7 +22,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("z", type=float, nargs="?",
                    help="third coordinate, for a rig planning in 3D (config/rig3d.toml)")
     p.add_argument("--field", metavar="F",
-                   help="a field JSON file (sent inline) or the name of one in config/fields/")
+                   help="a field JSON file (sent inline) or the name of one in config/fields/; "
+                        "refused (field_mismatch) unless it is the daemon's active field or "
+                        "--replace-field is given")
+    p.add_argument("--replace-field", action="store_true",
+                   help="make --field the daemon's active field for this and every later "
+                        "goal (the checks and reply of shovel/R/field, before planning)")
     p.add_argument("--radius", type=float, metavar="R", help="turning radius (default: config)")
     p.add_argument("--wait", action="store_true", help="follow the goal until it arrives")
     p.add_argument("--timeout", type=float, default=120.0, metavar="S",
@@ -96,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
     request: dict = {"target": target}
     if args.field is not None:
         request["field"] = _field_arg(args.field)
+        if args.replace_field:
+            request["replace_field"] = True
+    elif args.replace_field:
+        raise InvalidConfig("--replace-field needs --field")
     if args.radius is not None:
         request["radius"] = args.radius
     watch = GoalWatch()

@@ -41,6 +41,10 @@ def render(s: dict, rig: str) -> str:
                      f"route length {_num(g.get('length'), '{:.2f}')}")
     else:
         lines.append("goal  none")
+    f = s.get("field")
+    if isinstance(f, dict):
+        lines.append(f"field {f.get('name')!r} version {f.get('version')}  "
+                     f"digest {str(f.get('digest') or '-')[:12]}")
     plane = s.get("plane") or []
     ref = s.get("reference") or []
     ref0 = ref[0] if ref else None

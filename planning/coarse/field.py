@@ -108,6 +108,18 @@ class Field:
         return out
 
 
+def field_digest(field: Field) -> str:
+    """The field's identity: sha256 (hex) of its JSON form (:meth:`Field.to_json`) written
+    canonically (sorted keys, no spaces, shortest round-trip floats), so the same field
+    has the same digest wherever it was loaded or sent from."""
+    import hashlib
+    import json
+
+    text = json.dumps(field.to_json(), sort_keys=True, separators=(",", ":"),
+                      allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _keys(keys: list[str]) -> str:
     return short_repr(", ".join(k[:40] for k in keys[:10]), 200)
 
