@@ -44,7 +44,6 @@ from shovel.config.errors import (
     PlanningTimeout,
     ShovelError,
 )
-from shovel.config.validate import positive
 
 GOAL_KEYS = {"target", "field", "radius", "turn", "replace_field"}
 TURNS = ("circle", "ellipse")
@@ -78,7 +77,7 @@ def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
 def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
                        max_obstacles: int = 2000) -> GoalRequest:
     """Check a decoded request's shape; :class:`InvalidGoal`/:class:`InvalidField` if wrong."""
-    from shovel.planning.coarse.field import _vector, parse_field
+    from shovel.planning.coarse.field import _vector, check_radius, parse_field
 
     if not isinstance(obj, dict):
         raise InvalidGoal(f"a goal request must be a JSON object, got {type(obj).__name__}")
@@ -104,8 +103,8 @@ def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
     if field is not None and field.dim != dim:
         raise InvalidField(f"the field is {field.dim}-D, the rig's plane {dim}-D")
     radius = None
-    if obj.get("radius") is not None:
-        radius = positive(obj["radius"], "radius", allow_zero=True, error=InvalidGoal)
+    if obj.get("radius") is not None:     # checked as a coordinate is
+        radius = check_radius(obj["radius"], "radius", error=InvalidGoal)
     turn = obj.get("turn")
     if turn is not None and turn not in TURNS:
         raise InvalidGoal(f"turn must be one of {', '.join(TURNS)}")

@@ -254,6 +254,25 @@ def test_a_goal_refused_after_planning_leaves_the_move_going(rig):
     assert np.allclose(s["plane"], near, atol=0.5), s["plane"]
 
 
+# -- 7: degenerate geometry --------------------------------------------------------------
+@pytest.mark.parametrize("request_, error, words", [
+    ({"target": BACK, "replace_field": True,
+      "field": {**FIELD, "obstacles": [{"min": [-20, 600], "max": [-20, 700]}]}},
+     "invalid_field", "zero extent"),
+    ({"target": [0.0, 700.0], "replace_field": True,     # a wall flush with both bounds
+      "field": {**FIELD, "obstacles": [{"min": [-30, 600], "max": [30, 610]}]}},
+     "no_path", "no collision-free route"),
+    ({"target": BACK, "radius": 1e308}, "invalid_goal", "largest coordinate"),
+    ({"target": BACK, "radius": 1e-300}, "invalid_field", "resolution"),
+])
+def test_degenerate_geometry_is_refused_with_its_reason(rig, request_, error, words):
+    d, c, rec = rig
+    r = c.query("goal", request_, timeout=30)
+    assert not r["accepted"] and r["error"] == error and words in r["reason"], r
+    assert all(s["mode"] in ("idle", "arrived") for s in rec.during(0.3))
+    assert c.query("field", FIELD)["accepted"]
+
+
 # -- 2: refused means not carried out ----------------------------------------------------
 def test_a_request_refused_for_a_timeout_is_never_carried_out(rig):
     d, c, rec = rig

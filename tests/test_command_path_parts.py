@@ -102,3 +102,51 @@ def test_a_route_prepared_in_chunks_has_the_corridors_of_one_call(cfg, monkeypat
         ctl.prepare_waypoints(wp, field, spec, max_work=399 * 30 - 1)
     c.install_route(route, c.prepare_mpc(route.rows))
     assert c.mode == "follow" and c.corridors is route.corridors
+
+
+def test_zero_extent_obstacles_are_refused_by_the_one_field_validator():
+    from shovel.config.errors import InvalidField
+    from shovel.planning.coarse.field import parse_field
+
+    for ob in ({"min": [1, 2], "max": [1, 5]}, {"min": [1, 2], "max": [4, 2]}):
+        with pytest.raises(InvalidField, match="zero extent"):
+            parse_field({"obstacles": [ob]})
+
+
+def test_a_bound_is_a_wall_an_obstacle_flush_with_it_seals_the_passage():
+    """A wall flush with both bounds leaves no way round it (before: a route of zero width
+    along each bound); one unit short of a bound leaves that unit."""
+    from shovel.config.errors import NoPath
+    from shovel.planning.coarse.field import parse_field
+    from shovel.planning.coarse.planner import plan
+
+    def field(x1):
+        return parse_field({"bounds": [0, 0, 85, 100], "obstacles": [
+            {"min": [20, 30], "max": [85, 35]}, {"min": [0, 60], "max": [x1, 65]}]})
+
+    with pytest.raises(NoPath):
+        plan(field(85), start=[10, 10], goal=[10, 90])
+    p = plan(field(84), start=[10, 10], goal=[10, 90])
+    assert [84.0, 60.0] in p.waypoints.tolist()      # through the unit left at x 84 .. 85
+    assert np.all(p.waypoints[:, 0] > 0)             # not along the bound x = 0
+
+
+@pytest.mark.parametrize("radius, ok", [(0.0, True), (1e-12, True), (0.5, True),
+                                        (1e-300, False), (1e-16, False), (1e13, False),
+                                        (1e308, False), (float("nan"), False), (-1.0, False)])
+def test_a_radius_is_checked_as_a_coordinate_is(radius, ok):
+    from shovel.config.errors import InvalidField, InvalidGoal
+    from shovel.daemon.goals import parse_goal_request
+    from shovel.planning.coarse.field import load_field
+    from shovel.planning.coarse.planner import plan
+
+    f = load_field("narrow-passage")
+    if not ok:
+        with pytest.raises((InvalidField, InvalidGoal)):
+            parse_goal_request({"target": [2, 44], "radius": radius}, 2, [])
+            plan(f, radius=radius)
+        with pytest.raises(InvalidField):
+            plan(f, radius=radius)
+        return
+    assert parse_goal_request({"target": [2, 44], "radius": radius}, 2, []).radius == radius
+    assert plan(f, radius=radius).length > 0

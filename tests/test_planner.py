@@ -260,8 +260,11 @@ def test_margin_can_close_a_passage_and_swallow_the_start():
     # the slot is 0.5 wide: a margin of 0.25 closes it (the grown boxes share a seam)
     p = plan(f, margin=0.25)
     assert p.waypoints[1].tolist() == [8.25, 23.75]
-    # at 4 the corridor is as wide as a line along the bound (touching is allowed)
-    assert plan(f, margin=4).waypoints[1].tolist() == [12, 20]
+    # just under 4 the corridor is a sliver along the bound; at 4 the grown barrier is
+    # flush with the bound, which is a wall: the passage is sealed as by a seam (issue 14)
+    assert np.allclose(plan(f, margin=3.99).waypoints[1], [11.99, 20.01])
+    with pytest.raises(NoPath, match="grown by 4"):
+        plan(f, margin=4)
     with pytest.raises(NoPath, match="grown by 5"):
         plan(f, margin=5)   # the corridor closes against the bound too
     with pytest.raises(StartInObstacle, match="grown by margin 9"):

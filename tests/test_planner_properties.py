@@ -1,7 +1,8 @@
 """Property tests of the planner on random fields against a brute-force reference.
 
 Fields are small boxes on an integer grid, so shared edges (seams), corner contacts,
-T-junctions, overlaps and zero-width boxes are frequent. The reference is written
+T-junctions, overlaps and boxes flush with the bounds are frequent (a box of zero width is
+refused by the field format: it would block nothing). The reference is written
 plainly: a segment is free when no piece of it, between the parameters where it crosses
 a box's boundary line, has its midpoint in the interior of the union of the boxes (a
 point is interior when the four points diagonally around it at a tiny offset each lie in
@@ -71,12 +72,23 @@ def reference_nodes(boxes, bounds, start, goal):
     return nodes
 
 
+def walls(bounds, reach=100.0):
+    """The outside of ``bounds`` as four boxes: a bound is a wall (a box flush with it
+    seals the passage along it, as a seam does)."""
+    if bounds is None:
+        return []
+    x0, y0, x1, y1 = bounds
+    lo, hi = (x0 - reach, y0 - reach), (x1 + reach, y1 + reach)
+    return [(lo, (x0, hi[1])), ((x1, lo[1]), hi), (lo, (hi[0], y0)), ((lo[0], y1), hi)]
+
+
 def reference_graph(boxes, bounds, start, goal):
     nodes = reference_nodes(boxes, bounds, start, goal)
+    solid = list(boxes) + walls(bounds)
     edges = set()
     for i in range(len(nodes)):
         for j in range(i + 1, len(nodes)):
-            if reference_segment_free(nodes[i], nodes[j], boxes):
+            if reference_segment_free(nodes[i], nodes[j], solid):
                 edges.add((i, j))
     return nodes, edges
 
@@ -104,8 +116,8 @@ def reference_shortest(nodes, edges):
 
 def boxes_on(size, longest):
     """Boxes with corners on the integer grid [0, size], sides up to ``longest``."""
-    return st.tuples(st.integers(0, size), st.integers(0, size), st.integers(0, longest),
-                     st.integers(0, longest)).map(
+    return st.tuples(st.integers(0, size), st.integers(0, size), st.integers(1, longest),
+                     st.integers(1, longest)).map(
         lambda b: ((b[0], b[1]), (b[0] + b[2], b[1] + b[3])))
 
 
@@ -168,7 +180,7 @@ def test_graph_and_length_match_the_brute_force_reference(case):
     assert math.isclose(p.length, best, rel_tol=1e-12, abs_tol=1e-12)
     # the route never enters an obstacle interior and stays in bounds
     for a, b in zip(p.waypoints[:-1], p.waypoints[1:], strict=False):
-        assert reference_segment_free(tuple(a), tuple(b), boxes)
+        assert reference_segment_free(tuple(a), tuple(b), boxes + walls(bounds))
     if bounds is not None:
         assert np.all(p.waypoints >= bounds[:2]) and np.all(p.waypoints <= bounds[2:])
     assert p.waypoints[0].tolist() == list(start) and p.waypoints[-1].tolist() == list(goal)
@@ -224,7 +236,8 @@ def test_angular_index_agrees_with_the_plain_segment_test(seed, aligned):
     lo = rng.uniform(0, 40, (60, 2))
     hi = lo + rng.uniform(0.5, 6, (60, 2))
     if aligned:
-        lo, hi = np.round(lo), np.round(hi)
+        lo = np.round(lo)
+        hi = np.maximum(np.round(hi), lo + 1)
     obj = {"bounds": [-1, -1, 48, 48], "start": [-1, -1], "goal": [48, 48],
            "obstacles": [{"min": a, "max": b} for a, b in zip(lo.tolist(), hi.tolist(),
                                                               strict=True)]}

@@ -36,6 +36,10 @@ MAX_OBSTACLES = 20_000
 #: Largest coordinate magnitude accepted: beyond it, differences and cross products of
 #: coordinates in the geometry could overflow to infinity (and NaN) instead of failing.
 MAX_COORDINATE = 1e12
+#: A non-zero turning radius below this fraction of the field's size is under the
+#: geometry's resolution (within ~50 rounding errors of the size: its circles round away,
+#: "no route" where a larger one plans): refused, as 0 means no turning limit
+RADIUS_RESOLUTION = 1e-14
 
 
 @dataclass(frozen=True)
@@ -138,6 +142,21 @@ def _vector(v: Any, dim: int | None, where: str) -> np.ndarray:
                        for k, x in enumerate(v)], dtype=float)
 
 
+def check_radius(v: Any, what: str = "radius", field: Field | None = None,
+                 error: type = InvalidField) -> float:
+    """A turning radius checked as a coordinate is (a finite number, at most
+    :data:`MAX_COORDINATE`) and >= 0; with ``field``, a non-zero one below
+    :data:`RADIUS_RESOLUTION` times the field's size is refused too (0: no turning limit)."""
+    r = number(v, what, lo=0.0, cap=MAX_COORDINATE, cap_name="coordinate magnitude",
+               error=error)
+    if field is not None and 0.0 < r < RADIUS_RESOLUTION * field.scale():
+        raise error(f"{what} {r:g} is below the planner's resolution "
+                    f"({RADIUS_RESOLUTION:g} x the field's size {field.scale():g}): give 0 "
+                    f"for no turning limit, or at least "
+                    f"{RADIUS_RESOLUTION * field.scale():.3g}")
+    return r
+
+
 def _point(v: Any, dim: int, source: str, what: str) -> np.ndarray:
     return _vector(v, dim, f"{source}: {what}")
 
@@ -202,6 +221,10 @@ def parse_field(obj: Any, source: str = "<field>", max_obstacles: int = MAX_OBST
             if lo[k] > hi[k]:
                 raise InvalidField(f"{where}: min {lo[k]:g} > max {hi[k]:g} on axis "
                                    f"{AXIS_NAMES[k]}")
+            if lo[k] == hi[k]:   # a box without interior blocks nothing: never silently
+                raise InvalidField(f"{where}: zero extent on axis {AXIS_NAMES[k]} (min = "
+                                   f"max = {lo[k]:g}): it would block nothing; give it a "
+                                   f"thickness")
         mins.append(lo)
         maxs.append(hi)
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from shovel.config.errors import InvalidField, NoPath
-from shovel.planning.coarse.field import Field, check_endpoints
+from shovel.planning.coarse.field import Field, check_endpoints, check_radius
 from shovel.planning.coarse.search import dijkstra
 from shovel.planning.coarse.space import space_of
 from shovel.planning.coarse.turning import turn_shape
@@ -150,13 +150,9 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     if kw:
         raise TypeError(f"plan() got unexpected keyword argument(s) {', '.join(sorted(kw))}")
     space = space_of(field.dim)
-    try:
+    if isinstance(radius, (int, float, np.floating)) and not isinstance(radius, bool):
         radius = float(radius)
-    except (TypeError, ValueError):
-        raise InvalidField(f"{field.source}: radius must be a number, got {radius!r}") from None
-    if not np.isfinite(radius) or radius < 0:
-        raise InvalidField(f"{field.source}: radius must be a finite number >= 0, "
-                           f"got {radius}")
+    radius = check_radius(radius, f"{field.source}: radius", field)
     shape = turn_shape(radius, turn, axis_limits, dim=field.dim)   # None: straight lines
     grown = field.grown(margin)
     grown, s, g = resolve_endpoints(grown, start, goal)

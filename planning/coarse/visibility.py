@@ -53,6 +53,7 @@ import numpy as np
 from shovel.planning.coarse.boxes import (
     BLOCK_ELEMENTS,
     SourceIndex,
+    bounds_as_boxes,
     clear_from_sources,
     clear_sorted,
     code_bits,
@@ -206,7 +207,7 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
     mins, maxs = solid_boxes(field.mins, field.maxs)
     if mins.shape[0] == 0:
         return ok
-    seams = pieces.seams(mins, maxs) if seams is None else seams
+    seams = bounded_seams(pieces, field, mins, maxs) if seams is None else seams
     point = np.nonzero(ok & np.all(p == q, axis=1))[0]  # a point lies in an interior or not
     if point.size:
         ok[point] = ~points_in_obstacles(mins, maxs, p[point])
@@ -215,6 +216,18 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
     idx = np.nonzero(ok)[0]
     ok[idx] = ~seams.blocked(p[idx], q[idx], tol)
     return ok
+
+
+def bounded_seams(pieces: GraphPieces, field: Field, mins: np.ndarray,
+                  maxs: np.ndarray) -> Any:
+    """The seams of the boxes ``mins, maxs`` and of the field's bounds taken as walls (the
+    slabs outside them, :func:`~shovel.planning.coarse.boxes.bounds_as_boxes`): an obstacle
+    flush with a bound seals the passage along it as a seam between two obstacles does,
+    instead of leaving a path of zero width along the bound (issue 14)."""
+    if field.bounds is None:
+        return pieces.seams(mins, maxs)
+    bmins, bmaxs = bounds_as_boxes(field.bounds, field.scale(), field.dim)
+    return pieces.seams(np.vstack([mins, bmins]), np.vstack([maxs, bmaxs]))
 
 
 def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: bool = True,
@@ -252,7 +265,7 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
     eps = None if eps is None else float(eps) / scale
     points, blocked, node_set = pieces.nodes(field, start, goal, spacing, scale)
     mins, maxs = solid_boxes(field.mins, field.maxs)
-    seams = pieces.seams(mins, maxs)
+    seams = bounded_seams(pieces, field, mins, maxs)
     terminal = np.zeros(points.shape[0], dtype=bool)
     terminal[:2] = True
     test_all = count_unpruned or keep_unpruned or not (prune and eps is None)
