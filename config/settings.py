@@ -118,6 +118,10 @@ class LoopbackConfig:
     """the axes to simulate; default every configured axis, plane axes first"""
     initial_counts: Mapping[str, float] | None = setting(None, _mapping, value=number)
     """counts per axis at the start; default the middle of each encoder range"""
+    start: tuple[float, ...] | None = setting(None, numbers)
+    """the plane position (field units, one number per plane axis) the simulated arm
+    powers on at, e.g. inside the rig's field (``initial_counts`` and ``shovel run
+    --sim-start`` win); default the middle of each encoder range"""
     safety: SafetyConfig = flat(SafetyConfig)
     """``[driver]``'s safety settings, overridden by any given here"""
 

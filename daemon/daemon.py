@@ -161,6 +161,8 @@ class Daemon:
         if self.controller is None:
             self.controller = make_controller(self.cfg)
         self.field = self._load_field()
+        if self.sim_start is not None:
+            self._check_sim_start(np.asarray(self.sim_start, dtype=float))
         d, lg = self.s.daemon, self.s.log
         lifecycle = Lifecycle(d.arrival_tolerance, d.settle_time, d.arrived_time)
         self.logger = McapLogger(
@@ -193,6 +195,39 @@ class Daemon:
             progress_timeout=d.progress_timeout, log_lag=lambda: self.logger.lag,
             max_late_steps=d.max_late_steps)
         self.loop.field = self.field
+
+    def _check_sim_start(self, p: np.ndarray) -> None:
+        """``--sim-start`` within the axes' travel and outside the field's obstacles (grown
+        by the margin), refused at start-up with why (not a fault from cycle 0)."""
+        from shovel.planning.coarse.field import first_obstacle_containing
+
+        lo, hi = self._travel
+        for k, a in enumerate(self.cfg.plane):
+            if not lo[k] <= p[k] <= hi[k]:
+                raise InvalidConfig(f"--sim-start: {p[k]:g} on axis {a} is outside its "
+                                    f"travel [{lo[k]:g}, {hi[k]:g}]")
+        margin = self.s.daemon.margin
+        k = first_obstacle_containing(self.field.grown(margin) if margin else self.field, p)
+        if k is not None:
+            raise InvalidConfig(f"--sim-start ({', '.join(f'{v:g}' for v in p)}) lies inside "
+                                f"obstacle {k} of field {self.field.name!r}"
+                                + (f" (grown by margin {margin:g})" if margin else ""))
+
+    def _where_the_rig_is(self, e: ShovelError, start: Any, field: Any) -> ShovelError:
+        """A planner refusal of the *start* (the user never gave one: it is where the rig
+        is) said as such, with what to do."""
+        from shovel.config.errors import OutOfBounds, StartInObstacle
+
+        if not isinstance(e, (StartInObstacle, OutOfBounds)) or "start" not in e.message:
+            return e
+        here = ", ".join(f"{v:g}" for v in np.asarray(start, dtype=float))
+        where = "inside an obstacle of" if isinstance(e, StartInObstacle) else "outside"
+        out = type(e)(f"the rig is at ({here}), {where} the active field {field.name!r} "
+                      f"({e.message}): jog it clear (`shovel jog AXIS DISTANCE`) or make a "
+                      f"field that holds it the active one (`shovel goal X Y --field F "
+                      f"--replace-field`, or shovel/R/field)")
+        out.code = e.code
+        return out
 
     def run(self) -> int:
         self._build()
@@ -386,14 +421,10 @@ class Daemon:
             start, field = prep["start"], prep["field"]
             check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
             spec = self.controller.route_spec()
-            plan, route = self.planner.plan_route(
-                spec, self.cfg.limits.max_route_work,
-                field=entry_field(field, start, self._travel),
-                start=np.asarray(start).tolist(), goal=req.target.tolist(),
-                margin=self.s.daemon.margin,
-                radius=self.s.daemon.radius if req.radius is None else req.radius,
-                turn=req.turn or self.s.daemon.turn, count_unpruned=False,
-                axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
+            try:
+                plan, route = self._plan_route(spec, field, start, req)
+            except ShovelError as e:
+                raise self._where_the_rig_is(e, start, field) from None
             if prep.get("moving"):           # the move went on meanwhile: join it
                 snap = self.loop.request("snapshot")
                 if isinstance(snap, Verdict):
@@ -427,6 +458,17 @@ class Daemon:
                         "target": req.target.tolist(), "start": np.asarray(start).tolist(),
                         "accepted": True, "reason": reply["reason"], "field": fid})
         return reply
+
+    def _plan_route(self, spec: Any, field: Any, start: Any, req: Any) -> tuple:
+        """The plan and its prepared route, from the planner process."""
+        return self.planner.plan_route(
+            spec, self.cfg.limits.max_route_work,
+            field=entry_field(field, start, self._travel),
+            start=np.asarray(start).tolist(), goal=req.target.tolist(),
+            margin=self.s.daemon.margin,
+            radius=self.s.daemon.radius if req.radius is None else req.radius,
+            turn=req.turn or self.s.daemon.turn, count_unpruned=False,
+            axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
 
     def _goal_field(self, req: Any) -> dict | None:
         """A goal's own field: None if it is the active one; else the reply of replacing

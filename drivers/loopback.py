@@ -76,6 +76,18 @@ class LoopbackDriver(SafeDriver):
         if missing:
             raise InvalidConfig(f"loopback driver: no model for axis {', '.join(missing)}")
         start = {a: (cfg.axes[a].counts_min + cfg.axes[a].counts_max) / 2 for a in self.axes}
+        if s.start is not None:          # a plane position, field units
+            if len(s.start) != len(cfg.plane):
+                raise InvalidConfig(f"loopback driver: start needs {len(cfg.plane)} numbers "
+                                    f"(one per plane axis: {', '.join(cfg.plane)})")
+            for a, v in zip(cfg.plane, s.start, strict=True):
+                ax = cfg.axes[a]
+                c = ax.to_counts(float(v))
+                if not ax.counts_min <= c <= ax.counts_max and a in start:
+                    raise InvalidConfig(f"loopback driver: start {v:g} on axis {a} is "
+                                        f"outside its travel")
+                if a in start:
+                    start[a] = float(c)
         for a, v in (s.initial_counts or {}).items():
             if a not in start:
                 raise InvalidConfig(f"loopback driver: initial_counts names unknown axis {a!r}")
