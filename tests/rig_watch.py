@@ -11,12 +11,16 @@ from pathlib import Path
 
 from shovel.daemon.logger import read_log
 
-#: a field that fits the loopback rig's travel (shoulder deg x z mm) around its start
-#: (0, 420.65), the middle of the encoder ranges: a block to go around, room on every side
+#: a field that fits the loopback rig's travel (shoulder deg x z mm) around (0, 420.65),
+#: the middle of the encoder ranges (:data:`MID_TRAVEL`): a block to go around, room on
+#: every side
 FIELD = {"name": "fault-test", "bounds": [-30, 95, 30, 745],
          "obstacles": [{"name": "block", "min": [4, 335], "max": [8, 515]}]}
 #: a goal across the block from the start
 ACROSS = [12.0, 420.65]
+#: ``shovel run`` options that start the simulated arm there, mid-travel (the shipped rig
+#: powers it on at its own field's start: [driver.loopback] start)
+MID_TRAVEL = ["--sim-start", "0", "420.65166010129434"]
 #: slots a window of a few seconds may miss for reasons unrelated to what is tested: on a
 #: loaded 2-CPU machine the loop misses a slot about once a minute (docs/reliability.md,
 #: "Long runs"); a loop that waited on the network or the disk would miss dozens
@@ -103,7 +107,7 @@ def running_rig(log_dir: Path, fault_injection: bool = False) -> Iterator[tuple]
     if it still runs (a test may have stopped it itself)."""
     from shovel.daemon.spawn import DaemonProcess
 
-    d = DaemonProcess(log_dir, fault_injection=fault_injection).start()
+    d = DaemonProcess(log_dir, fault_injection=fault_injection, args=MID_TRAVEL).start()
     c = d.client()
     try:
         yield d, c, Recorder(c)

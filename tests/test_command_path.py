@@ -311,6 +311,37 @@ def test_sigstop_mid_move_is_loop_stalled_and_the_amplifiers_drop_the_command(ri
     rec.wait(lambda s: s["mode"] == "idle", 3)
 
 
+# -- 8: the default rig composes ---------------------------------------------------------
+def test_the_default_rig_composes_plain_run_then_the_fields_goal(tmp_path):
+    """Plain ``shovel run`` (the shipped rig: the loopback arm powers on at its field's
+    start) and ``shovel goal`` to the field's goal: it arrives."""
+    from shovel.daemon.spawn import DaemonProcess
+    from shovel.planning.coarse.field import load_field
+
+    field = load_field(CFG.field_path)
+    with DaemonProcess(tmp_path / "logs") as d:
+        with d.client() as c:
+            s = Recorder(c).last()
+            assert np.allclose(s["plane"], field.start, atol=0.1), s["plane"]
+        out = subprocess.run([sys.executable, "-m", "shovel.daemon", "goal",
+                              *map(str, field.goal.tolist()), "--wait", "--json",
+                              "--timeout", "90", "--connect", d.endpoint],
+                             capture_output=True, text=True, timeout=150)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert '"arrived": true' in out.stdout
+
+
+@pytest.mark.parametrize("where, words", [(["500", "16"], "outside its travel"),
+                                          (["3", "30"], "inside obstacle 0")])
+def test_a_sim_start_outside_the_travel_or_in_an_obstacle_is_refused_at_start(tmp_path,
+                                                                             where, words):
+    out = subprocess.run([sys.executable, "-m", "shovel.daemon", "run", "--log-dir",
+                          str(tmp_path), "--listen", "tcp/127.0.0.1:0", "--sim-start",
+                          *where], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and words in out.stderr, out.stderr[-2000:]
+    assert "ready" not in out.stderr
+
+
 def test_the_log_tells_it(rig):
     """Runs last: stop the daemon, then read the log: the cancelled request, the stall."""
     d, c, rec = rig

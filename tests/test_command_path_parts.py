@@ -150,3 +150,20 @@ def test_a_radius_is_checked_as_a_coordinate_is(radius, ok):
         return
     assert parse_goal_request({"target": [2, 44], "radius": radius}, 2, []).radius == radius
     assert plan(f, radius=radius).length > 0
+
+
+def test_a_refused_start_says_where_the_rig_is_and_what_to_do(cfg):
+    """The user never gave a start: a planner refusal of it is about where the rig is."""
+    from shovel.config.errors import GoalInObstacle, StartInObstacle
+    from shovel.daemon.daemon import Daemon, DaemonSettings
+    from shovel.planning.coarse.field import load_field
+
+    d = Daemon(cfg, DaemonSettings.from_config(cfg))
+    field = load_field("narrow-passage")
+    e = d._where_the_rig_is(StartInObstacle("f: start (3, 30) lies inside obstacle 0"),
+                            [3.0, 30.0], field)
+    assert isinstance(e, StartInObstacle) and e.code == "start_in_obstacle"
+    assert "the rig is at (3, 30)" in e.message and "narrow-passage" in e.message
+    assert "shovel jog" in e.message and "--replace-field" in e.message
+    other = GoalInObstacle("f: goal (3, 30) lies inside obstacle 0")
+    assert d._where_the_rig_is(other, [1.0, 16.0], field) is other

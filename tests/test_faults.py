@@ -18,6 +18,7 @@ import signal
 import pytest
 from rig_watch import (
     FIELD,
+    MID_TRAVEL,
     Recorder,
     assert_every_cycle,
     log_records,
@@ -162,7 +163,7 @@ def test_log_holds_every_cycle_and_each_reaction(rig):
 
 
 def test_sigkill_mid_move_leaves_every_cycle_up_to_the_last_chunk(tmp_path):
-    d = DaemonProcess(tmp_path).start()
+    d = DaemonProcess(tmp_path, args=MID_TRAVEL).start()
     try:
         with d.client() as c:
             rec = Recorder(c)
@@ -192,8 +193,8 @@ def test_no_progress_is_a_fault(tmp_path):
     """Both plane axes stuck, the driver's own stall check off: only the loop's progress
     watch can tell that the rig goes nowhere."""
     cfg = rig_file(tmp_path, stall_time_s="0.0", progress_timeout="1.5")
-    with DaemonProcess(tmp_path / "logs", config=cfg, fault_injection=True) as d, \
-            d.client() as c:
+    with DaemonProcess(tmp_path / "logs", config=cfg, fault_injection=True,
+                       args=MID_TRAVEL) as d, d.client() as c:
         rec = Recorder(c)
         start_move(c, rec)
         for axis in CFG.plane:

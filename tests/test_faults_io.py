@@ -17,6 +17,7 @@ import time
 
 import pytest
 from rig_watch import (
+    MID_TRAVEL,
     UNRELATED_MISSES,
     Recorder,
     assert_every_cycle,
@@ -144,7 +145,7 @@ class LimitedDaemon(DaemonProcess):
 
 def test_log_disk_full_mid_move(tmp_path):
     cfg = rig_file(tmp_path, compression='"none"', chunk_kb="8", flush_interval="0.1")
-    d = LimitedDaemon(tmp_path / "logs", config=cfg, fsize=192 * 1024).start()
+    d = LimitedDaemon(tmp_path / "logs", config=cfg, fsize=192 * 1024, args=MID_TRAVEL).start()
     try:
         with d.client() as c:
             rec = Recorder(c)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from rig_watch import ACROSS, FIELD
+from rig_watch import ACROSS, FIELD, MID_TRAVEL
 
 from shovel.config import CONFIG_DIR
 from shovel.daemon.bus import DEFAULT_LIMITS, TransportLimits
@@ -75,7 +75,7 @@ class Rig:
         self.daemon = DaemonProcess(
             out / "logs", endpoint=self.endpoint,
             zenoh_config=shipped(f"rig-{kind}", pki, self.port, out),
-            client_config=self.client_file("operator")).start()
+            client_config=self.client_file("operator"), args=MID_TRAVEL).start()
 
     def client_file(self, user: str) -> Path:
         return shipped(f"client-{self.kind}", self.pki, self.port, self.out, user)
