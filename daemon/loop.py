@@ -426,6 +426,12 @@ class ControlLoop:
         self._serve_requests(cy)
         t2 = self.clock()
         cy.timing["requests"] = _ms(t2 - t1)
+        if t2 - c0 > self.max_late_steps * self.step and self.lifecycle.mode is not Mode.FAULT:
+            # a phase blocked (a request's handler): the reading is that old now, and a
+            # command computed from it must not be written
+            self._fault(woke, "loop_stalled", f"the cycle's read and requests took "
+                        f"{t2 - c0:.3f} s ({(t2 - c0) / self.step:.1f} steps, more than "
+                        f"[daemon] max_late_steps {self.max_late_steps:g})")
         self._update(cy)
         t3 = self.clock()
         cy.timing.update(_update_times(cy.step, _ms(t3 - t2)))

@@ -167,3 +167,14 @@ def test_a_refused_start_says_where_the_rig_is_and_what_to_do(cfg):
     assert "shovel jog" in e.message and "--replace-field" in e.message
     other = GoalInObstacle("f: goal (3, 30) lies inside obstacle 0")
     assert d._where_the_rig_is(other, [1.0, 16.0], field) is other
+
+
+def test_a_cycle_whose_requests_block_faults_before_it_writes(cfg):
+    """A handler that blocks the loop (the injected freeze): the same cycle faults before
+    its update and write, so no command computed on the old reading goes out."""
+    loop, faults = make_loop(cfg, max_late_steps=2)
+    loop.run_cycle(0.0, 0.0)
+    loop.clock = iter(np.arange(0.0, 100.0, 0.05)).__next__   # each phase takes 50 ms
+    loop.run_cycle(loop.step, 0.0, 0.0)
+    assert loop.mode is Mode.FAULT and loop.lifecycle.fault_kind == "loop_stalled"
+    assert b"requests took" in faults[0]
