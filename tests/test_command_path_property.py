@@ -21,7 +21,7 @@ import threading
 import time
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from rig_watch import ACROSS, FIELD, log_records, running_rig
 from test_command_path import BACK, maze
@@ -77,6 +77,14 @@ def settle(c, rec) -> None:
 @settings(max_examples=EXAMPLES, deadline=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(steps)
+# every kind of trouble at least once, whatever the draws: a field replaced while a hard
+# goal is planned, a stop with a goal queued, goals refused while latched, a freeze mid-move
+@example([("field maze", False, 0.0), ("goal hard", True, 0.3), ("field", False, 2.5),
+          ("goal", True, 0.0), ("stop", False, 0.2), ("goal back", False, 0.0),
+          ("hold", False, 0.0), ("arm", False, 0.0)])
+@example([("goal", False, 0.5), ("freeze", False, 0.2), ("goal back", False, 0.0),
+          ("reset", False, 0.0), ("goal replaces field", False, 0.3),
+          ("goal other field", False, 0.0), ("goal refused", False, 0.0)])
 def test_random_interleavings(rig, plan):
     d, c, rec = rig
     threads = []
@@ -140,6 +148,11 @@ def test_the_log_shows_the_property_held(rig):
             assert any(abs(n - k) <= 1 for n in stalled), (k, sorted(stalled))
         for cmd in after[:5]:
             assert not any(cmd["inputs"].values()) or not cmd["written"], cmd
+
+    # the run met what the property is about (the explicit examples make sure of it)
+    replies = [(e["kind"], e["req"].get("cmd"), e["reply"].get("error")) for e in events]
+    assert ("cmd", "stop", None) in replies and freezes and stalled
+    assert ("goal", None, "stopped") in replies and ("goal", None, "field_changed") in replies
 
     # 4. refused goals never ran; accepted ones did
     seen = {s["goal"]["id"] for _, s in states if s.get("goal")}
