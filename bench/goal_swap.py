@@ -46,7 +46,8 @@ def main() -> None:
     cfg = load_config()
     field = parse_field(maze())
     ctl = PlaneController(cfg)
-    loop = ControlLoop(cfg, LoopbackDriver(cfg), ctl, max_late_steps=1e6)
+    loop = ControlLoop(cfg, LoopbackDriver(cfg, start=[0.0, 420.65166010129434]), ctl,
+                       max_late_steps=1e6)            # mid-travel, where the maze is
     loop.field = field
     cycles: list[tuple[float, float]] = []
     run_cycle = loop.run_cycle
@@ -74,6 +75,10 @@ def main() -> None:
         else:
             plan, route = planner.plan_route(ctl.route_spec(), None, **kw)
         mpc = None if route is None else ctl.prepare_mpc(route.rows)
+        while loop.lifecycle.fault_kind:        # a fault the last hand-over caused, late
+            faults[list(windows)[(i - 1) % 2]].append(loop.lifecycle.fault_kind)
+            loop.request("cmd", cmd="reset")
+            time.sleep(0.3)
         t0 = time.monotonic()
         v = loop.request("start_goal", timeout=60, goal_id=i, plan=plan,
                          target=MAZE_GOAL["target"], route=route, mpc=mpc)
