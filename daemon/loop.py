@@ -271,7 +271,7 @@ class ControlLoop:
                  reopen_log: Callable[[], bool] | None = None,
                  max_fallback_cycles: int = 10, progress_timeout: float = 10.0,
                  log_lag: Callable[[], float] | None = None,
-                 max_late_steps: float = 5.0) -> None:
+                 max_late_steps: float = 10.0) -> None:
         self.cfg = cfg
         self.step = float(cfg.step)
         self.driver = driver

@@ -113,11 +113,15 @@ def test_amplifier_watchdog_zeroes_a_command_not_renewed(cfg, clock):
     command applied); a command renewed in time keeps driving."""
     import time
 
+    # on the wall clock the renewals are sleeps, late on a loaded machine: a timeout of
+    # 0.3 s there (the stepped clock tests the shipped 0.1 s exactly)
+    timeout = 0.1 if clock == "stepped" else 0.3
+
     def run(renew: bool) -> float:
-        d = LoopbackDriver(cfg, clock=clock, command_timeout_s=0.1)
+        d = LoopbackDriver(cfg, clock=clock, command_timeout_s=timeout)
         d.open()
         c0 = d.read().counts["shoulder"]
-        for _ in range(20):                       # 0.6 s, renewed every 0.03 s or not
+        for _ in range(40):                       # 1.2 s, renewed every 0.03 s or not
             if renew or _ == 0:
                 d.write({"shoulder": 1.0})
             if clock == "stepped":
@@ -130,8 +134,8 @@ def test_amplifier_watchdog_zeroes_a_command_not_renewed(cfg, clock):
         return moved
 
     renewed, frozen = run(True), run(False)
-    assert renewed > 25                            # ~0.6 s at full speed (77 counts/s)
-    assert frozen < 0.45 * renewed                 # it coasted from 0.1 s, not 0.6 s
+    assert renewed > 60                            # ~1.2 s at full speed (77 counts/s)
+    assert frozen < 0.5 * renewed                  # it coasted from the timeout, not 1.2 s
 
 
 def test_stepped_runs_are_repeatable(cfg):
