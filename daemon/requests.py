@@ -72,6 +72,9 @@ def cmd(loop: ControlLoop, t: float, cmd: str) -> Verdict:
                            "reset_failed")
         lc.recovered(t)
         abandon_goal(loop, "reset")
+        if lc.mode is Mode.STOPPED:
+            return Verdict(True, "reset: driver re-opened; stopped, the stop latch holds: "
+                           "re-arm with `shovel cmd arm`")
         return Verdict(True, "reset: driver re-opened, holding position")
     v = lc.command(t, cmd)
     if v.accepted and lc.mode is Mode.IDLE and before is not Mode.IDLE:

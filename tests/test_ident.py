@@ -337,7 +337,10 @@ def test_wall_clock_stall_aborts_with_outputs_zeroed():
         if k >= n // 2:
             time.sleep(0.6)           # the loop stalls (a swapped-out process)
     for _attempt in range(3):     # a loaded machine may starve the run before the stall: retry
-        with make_driver(CFG, "loopback", clock="wall", axes=("shoulder",)) as d:
+        # no amplifier watchdog (command_timeout_s): it would zero the input in the stall
+        # and the driver's stall check would end the run first; this tests the rate check
+        with make_driver(CFG, "loopback", clock="wall", axes=("shoulder",),
+                         command_timeout_s=0) as d:
             with pytest.raises(IdentAborted) as e:
                 run_experiment(d, CFG, "shoulder", s, progress=progress)
             assert d.outputs == {"shoulder": 0.0} and d._plant_input()["shoulder"] == 0.0

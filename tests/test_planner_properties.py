@@ -88,7 +88,10 @@ def reference_graph(boxes, bounds, start, goal):
     edges = set()
     for i in range(len(nodes)):
         for j in range(i + 1, len(nodes)):
-            if reference_segment_free(nodes[i], nodes[j], solid):
+            if nodes[i] == nodes[j]:     # a point: free unless inside an obstacle (a point
+                if not in_union_interior(nodes[i], boxes):    # on a bound is in the field)
+                    edges.add((i, j))
+            elif reference_segment_free(nodes[i], nodes[j], solid):
                 edges.add((i, j))
     return nodes, edges
 
@@ -180,7 +183,8 @@ def test_graph_and_length_match_the_brute_force_reference(case):
     assert math.isclose(p.length, best, rel_tol=1e-12, abs_tol=1e-12)
     # the route never enters an obstacle interior and stays in bounds
     for a, b in zip(p.waypoints[:-1], p.waypoints[1:], strict=False):
-        assert reference_segment_free(tuple(a), tuple(b), boxes + walls(bounds))
+        assert reference_segment_free(tuple(a), tuple(b), boxes + walls(bounds)) or \
+            (tuple(a) == tuple(b) and not in_union_interior(tuple(a), boxes))
     if bounds is not None:
         assert np.all(p.waypoints >= bounds[:2]) and np.all(p.waypoints <= bounds[2:])
     assert p.waypoints[0].tolist() == list(start) and p.waypoints[-1].tolist() == list(goal)
