@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 from fleet_harness import WatchAll, field_file, shovel, start_all
-from rig_watch import Recorder
+from rig_watch import MID_TRAVEL, Recorder
 from test_daemon_e2e import Datagrams
 
 from shovel.daemon.spawn import DaemonProcess, RouterProcess, free_endpoint
@@ -42,8 +42,8 @@ BACK_WITHIN = 20.0
 def fleet(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet")
     router = RouterProcess(d / "router").start()
-    rigs = {name: DaemonProcess(d / name, rig=name, connect=[router.endpoint])
-            for name in RIGS}
+    rigs = {name: DaemonProcess(d / name, rig=name, connect=[router.endpoint],
+                                args=MID_TRAVEL) for name in RIGS}
     try:
         start_all(list(rigs.values()))
         yield router, rigs, d
@@ -86,7 +86,7 @@ def test_goals_reach_each_rig_by_name_through_the_router(fleet):
     try:
         ids = {}
         for name, target in TARGETS.items():
-            p = shovel("goal", *map(str, target), "--field", field, "--json",
+            p = shovel("goal", *map(str, target), "--field", field, "--replace-field", "--json",
                        *via(router, name))
             assert p.returncode == 0, p.stderr
             reply = json.loads(p.stdout)
@@ -129,7 +129,8 @@ def test_rigs_run_on_safely_without_the_router_and_flow_again_when_it_is_back(fl
         try:
             watch.wait(lambda t: set(t) == set(RIGS), 30.0, what="all rigs")
             # r1 on its way back to the start when the router dies
-            p = shovel("goal", "0", "420.65", "--field", field, "--json", *via(router, "r1"))
+            p = shovel("goal", "0", "420.65", "--field", field, "--replace-field", "--json",
+                       *via(router, "r1"))
             assert p.returncode == 0 and json.loads(p.stdout)["accepted"], p.stderr
             goal = json.loads(p.stdout)["id"]
             rec.wait(lambda s: (s.get("goal") or {}).get("id") == goal

@@ -126,8 +126,9 @@ def test_an_operator_commands_only_the_rig_the_acl_gives_them(fleet):
         p = shovel(*as_user(fleet, "carol", "cmd", "reset", "--timeout", "2", "--rig", rig))
         assert p.returncode == 2 and "no_daemon" in p.stderr, (p.stdout, p.stderr)
         assert mode_of(fleet, rig) == "stopped"
-    # and alice's reset brings north back, south stays as bob left it
-    p = shovel(*as_user(fleet, "alice", "cmd", "reset", "--json", "--rig", "north"))
+    # and alice's arm (the stop latches: only arm re-arms) brings north back, south stays
+    # as bob left it
+    p = shovel(*as_user(fleet, "alice", "cmd", "arm", "--json", "--rig", "north"))
     assert p.returncode == 0 and json.loads(p.stdout)["accepted"], p.stderr
     assert mode_of(fleet, "north") != "stopped"
     assert mode_of(fleet, "south") == "stopped"
