@@ -192,7 +192,7 @@ def start_goal(loop: ControlLoop, t: float, goal_id: int, plan: Any, target: Any
     loop.progress.start(np.vstack([route.waypoints[:1], plan.waypoints]) if joined
                         else plan.waypoints, t)
     loop.goal = {"id": goal_id, "target": [float(x) for x in target], "status": "moving",
-                 "length": float(plan.length)}
+                 "length": float(plan.length), "started": t}
     return v
 
 
