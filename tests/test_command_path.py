@@ -313,8 +313,9 @@ def test_sigstop_mid_move_is_loop_stalled_and_the_amplifiers_drop_the_command(ri
 
 # -- 8: the default rig composes ---------------------------------------------------------
 def test_the_default_rig_composes_plain_run_then_the_fields_goal(tmp_path):
-    """Plain ``shovel run`` (the shipped rig: the loopback arm powers on at its field's
-    start) and ``shovel goal`` to the field's goal: it arrives."""
+    """Plain ``shovel run`` (the shipped rig: the loopback arm powers on mid-travel, above
+    the default field) and ``shovel goal`` to the field's goal: the route enters the field
+    from where the arm is, and it arrives."""
     from shovel.daemon.spawn import DaemonProcess
     from shovel.planning.coarse.field import load_field
 
@@ -322,11 +323,11 @@ def test_the_default_rig_composes_plain_run_then_the_fields_goal(tmp_path):
     with DaemonProcess(tmp_path / "logs") as d:
         with d.client() as c:
             s = Recorder(c).last()
-            assert np.allclose(s["plane"], field.start, atol=0.1), s["plane"]
+            assert s["mode"] == "idle" and s["field"]["name"] == field.name, s
         out = subprocess.run([sys.executable, "-m", "shovel.daemon", "goal",
                               *map(str, field.goal.tolist()), "--wait", "--json",
-                              "--timeout", "90", "--connect", d.endpoint],
-                             capture_output=True, text=True, timeout=150)
+                              "--timeout", "120", "--connect", d.endpoint],
+                             capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert '"arrived": true' in out.stdout
 

@@ -108,8 +108,9 @@ def test_free_space_semantics_as_documented():
     assert first_obstacle_containing(f, np.array([4.0, 4.0])) is None    # corner to corner
     assert first_obstacle_containing(f, np.array([2.0, 3.0])) is None    # a boundary
     assert first_obstacle_containing(f, np.array([8.0, 3.0])) is not None  # a seam
-    # a zero-width box is allowed
-    parse_field({"obstacles": [{"min": [1, 1], "max": [1, 5]}]})
+    # a box of zero extent is refused (it would block nothing), with its reason
+    with pytest.raises(errors.InvalidField, match="zero extent"):
+        parse_field({"obstacles": [{"min": [1, 1], "max": [1, 5]}]})
 
 
 def test_every_error_code_the_reference_names_exists():
@@ -117,7 +118,9 @@ def test_every_error_code_the_reference_names_exists():
                            .split("### JSON")[0]))
     codes = {c.code for c in vars(errors).values()
              if isinstance(c, type) and issubclass(c, errors.ShovelError)}
-    daemon_codes = {"not_homed", "busy", "fault", "rejected"}   # the daemon's verdicts
+    daemon_codes = {"not_homed", "busy", "fault", "rejected",    # the daemon's verdicts
+                    "stopped", "cancelled", "timeout", "field_changed", "superseded",
+                    "not_stopped"}                              # (the command path's)
     assert named - codes - daemon_codes <= {"reason", "error", "cmd"}, named - codes
 
 

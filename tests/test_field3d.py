@@ -4,7 +4,6 @@ and its picture, and the three-axis rig configuration."""
 
 import json
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -328,13 +327,8 @@ def test_three_axis_rig_extends_the_default():
     base, rig3d = load_config(), load_config(CONFIG_DIR / "rig3d.toml")
     assert rig3d.plane == ("shoulder", "z", "elbow")
     assert rig3d.axes == base.axes and rig3d.step == base.step
-    for table in ("limits", "daemon", "log", "bus", "mpc", "ident"):
+    for table in ("limits", "driver", "daemon", "log", "bus", "mpc", "ident"):
         assert getattr(rig3d, table) == getattr(base, table), table   # inherited whole
-    # the driver too, but where the simulated arm powers on: the 3D field's start
-    assert rig3d.driver.loopback.start == tuple(load_field(rig3d.field_path).start)
-    assert replace(rig3d.driver, loopback=replace(rig3d.driver.loopback,
-                                                  start=base.driver.loopback.start)) \
-        == base.driver
     assert rig3d.field_path.name == "truck-3d.json"
     assert load_field(rig3d.field_path).dim == 3
 

@@ -83,11 +83,16 @@ def test_driver_axes_and_defaults(cfg):
     with d:
         r = d.read()
         assert isinstance(r, Reading) and r.t == 0.0
-        # the shipped rig powers on at [driver.loopback] start, the default field's start
-        for a, v in zip(cfg.plane, cfg.driver.loopback.start, strict=True):
+        mid = (cfg.axes["z"].counts_min + cfg.axes["z"].counts_max) / 2
+        assert abs(r.counts["z"] - mid) <= 1
+    # [driver.loopback] start: a plane position (field units) to power on at
+    d = LoopbackDriver(cfg, clock="stepped", start=[1.0, 16.0])
+    with d:
+        r = d.read()
+        for a, v in zip(cfg.plane, (1.0, 16.0), strict=True):
             assert abs(r.counts[a] - cfg.axes[a].to_counts(v)) <= 1
-        mid = (cfg.axes["elbow"].counts_min + cfg.axes["elbow"].counts_max) / 2
-        assert abs(r.counts["elbow"] - mid) <= 1            # any other axis: mid-travel
+    with pytest.raises(InvalidConfig, match="outside its travel"):
+        LoopbackDriver(cfg, clock="stepped", start=[500.0, 16.0])
     d = LoopbackDriver(cfg, clock="stepped", axes=["z"], initial_counts={"z": -100})
     with d:
         assert d.read().counts == {"z": -100}
