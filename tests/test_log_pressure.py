@@ -138,8 +138,9 @@ def test_a_stalled_writer_is_a_fault_and_its_lag_is_in_the_state(tmp_path):
     loop = ControlLoop(CFG, drv, PointController(CFG), Lifecycle(0.5, 0.1, 0.2),
                        log=log.log, publish_state=lambda b: states.append(json.loads(b)),
                        log_failure=lambda: log.failure, log_lag=lambda: log.lag,
-                       reopen_log=log.reopen)
-    loop.start()
+                       reopen_log=log.reopen,
+                       max_late_steps=1e6)  # the log's fault is tested, not a loaded
+    loop.start()                            # machine's stall (loop_stalled: test_command_path*)
     loop.run(duration=0.6)
     lags = [s["log_lag_ms"] for s in states]
     assert lags[0] < 50 and max(lags) > 200 and lags == sorted(lags)

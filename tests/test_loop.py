@@ -88,7 +88,9 @@ def _loop(cfg, controller, records=None, faults=None, **kw):
 def test_loop_keeps_absolute_deadlines_and_times_every_phase(cfg):
     ctl = PointController(cfg)
     records = []
-    loop, drv = _loop(cfg, ctl, records)
+    # the overrun policy under load is tested here, not the stall fault a loaded machine
+    # may raise past [daemon] max_late_steps (tests/test_command_path_parts.py)
+    loop, drv = _loop(cfg, ctl, records, max_late_steps=1e6)
     loop.start()
     assert loop.mode is Mode.IDLE
     assert len(ctl.dts) == 2   # the warm-up steps (nominal and late dt), outputs unwritten
