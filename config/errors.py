@@ -140,6 +140,13 @@ class PlanningTimeout(PlanningError):
     code = "planning_timeout"
 
 
+class RouteTooComplex(PlanningError):
+    """A route whose corridors would cost more than ``[limits] max_route_work`` (sampled
+    legs x obstacles): refused before that work is spent."""
+
+    code = "route_too_complex"
+
+
 # -- the offline study (report ch. 7) -----------------------------------------------------
 class StudyError(ShovelError):
     """A study request that cannot be carried out."""
@@ -310,6 +317,13 @@ class InvalidGoal(DaemonError):
     """A goal request whose shape is wrong (not an object, bad target, bad option)."""
 
     code = "invalid_goal"
+
+
+class FieldMismatch(DaemonError):
+    """A goal that carries a field other than the daemon's active one, without asking to
+    replace it (``replace_field``)."""
+
+    code = "field_mismatch"
 
 
 class StartupFailed(DaemonError):

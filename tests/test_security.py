@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from rig_watch import ACROSS, FIELD
+from rig_watch import ACROSS, FIELD, MID_TRAVEL
 
 from shovel.config import CONFIG_DIR
 from shovel.daemon.bus import DEFAULT_LIMITS, TransportLimits
@@ -75,7 +75,7 @@ class Rig:
         self.daemon = DaemonProcess(
             out / "logs", endpoint=self.endpoint,
             zenoh_config=shipped(f"rig-{kind}", pki, self.port, out),
-            client_config=self.client_file("operator")).start()
+            client_config=self.client_file("operator"), args=MID_TRAVEL).start()
 
     def client_file(self, user: str) -> Path:
         return shipped(f"client-{self.kind}", self.pki, self.port, self.out, user)
@@ -219,7 +219,7 @@ def test_operator_commands(rig_tls):
     with zenoh.open(rig.config("operator")) as op:
         assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
         assert rig.mode() == "stopped"
-        assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+        assert command(op, "cmd", {"cmd": "arm"})[0]["accepted"] is True
         assert rig.mode() == "idle"
         assert len(watch_state(op)) > 10
         assert command(op, "sim", {"inject": "disconnect"}) == []   # not even operators
@@ -265,7 +265,8 @@ def test_mtls_certificate_is_the_identity(rig_mtls, pki):
             assert command(s, "goal", {"target": ACROSS, "field": FIELD}) == []
     assert rig.mode() == "idle"
     with zenoh.open(rig.config("operator")) as op:
-        r = command(op, "goal", {"target": ACROSS, "field": FIELD}, timeout=30)
+        r = command(op, "goal", {"target": ACROSS, "field": FIELD, "replace_field": True},
+                    timeout=30)
         assert r and r[0]["accepted"] is True, r
         assert alive(op) == 1
         assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
@@ -328,7 +329,7 @@ def test_a_user_over_the_session_cap_is_cut_off_and_an_operator_still_stops(rig_
         assert len(watch_state(first, 0.3)) > 3              # the first one never was
         with zenoh.open(rig.config("operator")) as op:       # same address, another user
             assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
-            assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
+            assert command(op, "cmd", {"cmd": "arm"})[0]["accepted"] is True
 
 
 def test_with_logins_the_session_cap_is_per_client_address(rig_tls):
