@@ -72,7 +72,59 @@ def free_address(host: str = "127.0.0.1") -> str:
     return f"{host}:{port}"
 
 
-class DaemonProcess:
+class _ChildProcess:
+    """What a daemon and a router started as subprocesses share: the process, its stderr
+    kept in a file, and the ways it ends."""
+
+    proc: subprocess.Popen | None = None
+    stderr_path: Path
+    _stderr = None
+
+    def _popen(self, mode: str) -> None:
+        self._stderr = open(self.stderr_path, mode)  # noqa: SIM115 - closed in wait()
+        self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
+                                     stdout=self._stderr, stderr=self._stderr,
+                                     env={**os.environ, PARENT_ENV: str(os.getpid()),
+                                          **self.env})
+
+    def stderr(self) -> str:
+        try:
+            return self.stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.running():
+            self.proc.send_signal(sig)
+
+    def wait(self, timeout: float = 20.0) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is not None and self._stderr is not None \
+                    and not self._stderr.closed:
+                self._stderr.close()
+
+    def terminate(self, timeout: float = 20.0) -> int:
+        """SIGTERM, then wait (SIGKILL if it does not end in ``timeout``)."""
+        self.signal(signal.SIGTERM)
+        try:
+            return self.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+
+    def kill(self) -> None:
+        if self.running():
+            self.proc.kill()
+        if self.proc is not None:
+            self.wait(10)
+
+
+class DaemonProcess(_ChildProcess):
     """``python -m shovel.daemon run`` in a subprocess, its stderr kept in a file.
 
     Parameters
@@ -119,7 +171,6 @@ class DaemonProcess:
         self.connect = list(connect or [])
         self.listen = listen
         self.foxglove = foxglove or free_address()
-        self.proc: subprocess.Popen | None = None
         self.stderr_path = self.log_dir / "daemon-stderr.txt"
 
     def command(self) -> list[str]:
@@ -141,11 +192,7 @@ class DaemonProcess:
         from shovel.config.errors import NoDaemon
 
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        self._stderr = open(self.stderr_path, "wb")  # noqa: SIM115 - closed in wait()
-        self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
-                                     stdout=self._stderr, stderr=self._stderr,
-                                     env={**os.environ, PARENT_ENV: str(os.getpid()),
-                                          **self.env})
+        self._popen("wb")
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -163,12 +210,6 @@ class DaemonProcess:
         raise StartupFailed(f"the daemon did not come up within {timeout:g} s: "
                             f"{self.stderr()[-2000:]}")
 
-    def stderr(self) -> str:
-        try:
-            return self.stderr_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
     def client(self):
         from shovel.daemon.bus import BusClient
 
@@ -177,35 +218,6 @@ class DaemonProcess:
 
     def log_paths(self) -> list[Path]:
         return sorted(self.log_dir.glob("*.mcap"))
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def signal(self, sig: int) -> None:
-        if self.running():
-            self.proc.send_signal(sig)
-
-    def wait(self, timeout: float = 20.0) -> int:
-        try:
-            return self.proc.wait(timeout)
-        finally:
-            if self.proc.poll() is not None and not self._stderr.closed:
-                self._stderr.close()
-
-    def terminate(self, timeout: float = 20.0) -> int:
-        """SIGTERM, then wait (SIGKILL if it does not end in ``timeout``)."""
-        self.signal(signal.SIGTERM)
-        try:
-            return self.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise
-
-    def kill(self) -> None:
-        if self.running():
-            self.proc.kill()
-        if self.proc is not None:
-            self.wait(10)
 
     def __enter__(self) -> DaemonProcess:
         return self.start()
@@ -218,7 +230,7 @@ class DaemonProcess:
                 pass
 
 
-class RouterProcess:
+class RouterProcess(_ChildProcess):
     """``python -m shovel.daemon router`` in a subprocess (a fleet's router in tests), its
     stderr kept in a file; :meth:`start` again after :meth:`kill` is a router restart."""
 
@@ -230,9 +242,7 @@ class RouterProcess:
         self.endpoint = endpoint or free_endpoint()
         self.zenoh_config = zenoh_config
         self.args = list(args or [])
-        self.proc: subprocess.Popen | None = None
         self.stderr_path = self.folder / "router-stderr.txt"
-        self._stderr = None
 
     def command(self) -> list[str]:
         cmd = [sys.executable, "-m", "shovel.daemon", "router", "--listen", self.endpoint]
@@ -243,12 +253,8 @@ class RouterProcess:
     def start(self, timeout: float = 30.0) -> RouterProcess:
         """Start it and wait for its ``ready:`` line."""
         self.folder.mkdir(parents=True, exist_ok=True)
-        self._stderr = open(self.stderr_path, "ab")  # noqa: SIM115 - closed in wait()
-        start = self.stderr_path.stat().st_size
-        self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL,
-                                     stdout=self._stderr, stderr=self._stderr,
-                                     env={**os.environ, PARENT_ENV: str(os.getpid()),
-                                          **self.env})
+        start = self.stderr_path.stat().st_size if self.stderr_path.exists() else 0
+        self._popen("ab")  # appended: a restart's lines after the last run's
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if "ready:" in self.stderr()[start:]:
@@ -260,38 +266,6 @@ class RouterProcess:
         self.kill()
         raise StartupFailed(f"the router did not come up within {timeout:g} s: "
                             f"{self.stderr()[-2000:]}")
-
-    def stderr(self) -> str:
-        try:
-            return self.stderr_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def wait(self, timeout: float = 20.0) -> int:
-        try:
-            return self.proc.wait(timeout)
-        finally:
-            if self.proc.poll() is not None and self._stderr is not None:
-                self._stderr.close()
-
-    def terminate(self, timeout: float = 20.0) -> int:
-        """SIGTERM, then wait (SIGKILL if it does not end in ``timeout``)."""
-        if self.running():
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.kill()
-            raise
-
-    def kill(self) -> None:
-        if self.running():
-            self.proc.kill()
-        if self.proc is not None:
-            self.wait(10)
 
     def __enter__(self) -> RouterProcess:
         return self.start()
