@@ -13,9 +13,14 @@ failure is the reply's reason:
    says where the plan must start;
 5. the coarse planner finds a route with the turning limits (``plan()``), in a separate
    process (:class:`PlannerProcess`), so planning never takes the loop's CPU time slice
-   or its interpreter lock; a planner that runs past its timeout is killed and restarted.
+   or its interpreter lock; a planner that runs past its timeout is killed and restarted;
+6. the same process prepares what following the route needs
+   (:func:`~shovel.planning.control.controller.prepare_route`: the sampled route and every
+   leg's corridor), refusing a route over ``[limits] max_route_work`` legs x obstacles
+   (``route_too_complex``) before spending that work.
 
-Only then is the plan handed to the loop, which starts ``moving``.
+Only then is the finished route handed to the loop, which swaps it in and starts
+``moving``: nothing a goal costs runs on the loop thread.
 """
 
 from __future__ import annotations
@@ -39,9 +44,8 @@ from shovel.config.errors import (
     PlanningTimeout,
     ShovelError,
 )
-from shovel.config.validate import positive
 
-GOAL_KEYS = {"target", "field", "radius", "turn"}
+GOAL_KEYS = {"target", "field", "radius", "turn", "replace_field"}
 TURNS = ("circle", "ellipse")
 FIELD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 
@@ -49,9 +53,10 @@ FIELD_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 @dataclass
 class GoalRequest:
     target: np.ndarray
-    field: Any            # a Field, or None: keep the daemon's current field
+    field: Any            # a Field, or None: the daemon's active field
     radius: float | None  # None: the configured default
     turn: str | None
+    replace_field: bool = False   # make ``field`` the active one (as shovel/R/field)
 
 
 def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
@@ -72,7 +77,7 @@ def field_by_name(name: str, dirs: list[Path], max_obstacles: int):
 def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
                        max_obstacles: int = 2000) -> GoalRequest:
     """Check a decoded request's shape; :class:`InvalidGoal`/:class:`InvalidField` if wrong."""
-    from shovel.planning.coarse.field import _vector, parse_field
+    from shovel.planning.coarse.field import _vector, check_radius, parse_field
 
     if not isinstance(obj, dict):
         raise InvalidGoal(f"a goal request must be a JSON object, got {type(obj).__name__}")
@@ -98,12 +103,17 @@ def parse_goal_request(obj: Any, dim: int, field_dirs: list[Path],
     if field is not None and field.dim != dim:
         raise InvalidField(f"the field is {field.dim}-D, the rig's plane {dim}-D")
     radius = None
-    if obj.get("radius") is not None:
-        radius = positive(obj["radius"], "radius", allow_zero=True, error=InvalidGoal)
+    if obj.get("radius") is not None:     # checked as a coordinate is
+        radius = check_radius(obj["radius"], "radius", error=InvalidGoal)
     turn = obj.get("turn")
     if turn is not None and turn not in TURNS:
         raise InvalidGoal(f"turn must be one of {', '.join(TURNS)}")
-    return GoalRequest(target, field, radius, turn)
+    replace = obj.get("replace_field", False)
+    if not isinstance(replace, bool):
+        raise InvalidGoal("replace_field must be true or false")
+    if replace and field is None:
+        raise InvalidGoal("replace_field needs a field")
+    return GoalRequest(target, field, radius, turn, replace)
 
 
 def plane_travel(cfg) -> np.ndarray:
@@ -136,6 +146,32 @@ def check_target(field, target: np.ndarray, travel: np.ndarray, margin: float,
                              f"obstacle {k}{extra} of field {field.name!r}")
 
 
+def join_moving(plan: Any, route: Any, here: Any, spec: Any) -> Any:
+    """A route planned from where a moving rig was (``plan.waypoints[0]``), joined to where
+    it is now (``here``, it moved on meanwhile): the segment back to the plan's start,
+    checked clear of the field as planned, and its corridor put before the route's (off
+    the loop; the loop then checks the rig is still in that first corridor). The rig came
+    from the plan's start along its old route, so the segment usually retraces it.
+    :class:`~shovel.config.errors.NoPath` if the segment is blocked (the move goes on)."""
+    from shovel.config.errors import NoPath
+    from shovel.planning.coarse.visibility import segments_clear
+    from shovel.planning.control.controller import PreparedRoute, prepare_waypoints
+    from shovel.planning.control.corridor import Corridors
+
+    here = np.asarray(here, dtype=float)
+    p0 = np.asarray(plan.waypoints[0], dtype=float)
+    if not bool(segments_clear(here[None, :], p0[None, :], plan.field,
+                               check_bounds=False)[0]):
+        raise NoPath("the rig moved on while the goal was planned and the way back to where "
+                     "its plan starts is not clear; send the goal again")
+    link = prepare_waypoints(np.stack([here, p0]), plan.field, spec)
+    c, r = link.corridors, route.corridors
+    joined = Corridors(*(np.concatenate([getattr(c, k), getattr(r, k)])
+                         for k in ("normals", "offsets", "obstacle")))
+    return PreparedRoute(np.vstack([here[None, :], route.waypoints]), joined, route.rows,
+                         route.work + link.work)
+
+
 # -- the planner process -----------------------------------------------------------------
 
 def _planner_main(conn, nice: int, parent: int | None = None) -> None:
@@ -161,8 +197,20 @@ def _planner_main(conn, nice: int, parent: int | None = None) -> None:
             job = conn.recv()
             if job is None:
                 return
+            kwargs = dict(job)
+            prepare = kwargs.pop("prepare", None)
             try:
-                reply = ("ok", plan(**job))
+                result = plan(**kwargs)
+                if prepare is not None:
+                    from dataclasses import replace
+
+                    from shovel.planning.control.controller import prepare_route
+
+                    if prepare.get("obstacles") is not None:   # corridors around these
+                        result = replace(result, field=prepare["obstacles"])
+                    result = (result, prepare_route(result, prepare["spec"],
+                                                    prepare["max_work"]))
+                reply = ("ok", result)
             except ShovelError as e:
                 reply = ("error", (type(e).__name__, e.code, e.message))
             except Exception as e:  # a planner bug: a reason for the reply, not a dead daemon
@@ -205,6 +253,17 @@ class PlannerProcess:
             raise PlanningTimeout(f"the planner process did not start within {timeout:g} s")
         tag, _ = self._conn.recv()
         self._ready = tag == "ready"
+
+    def plan_route(self, spec: Any, max_work: int | None, obstacles: Any = None,
+                   **kwargs: Any):
+        """``(plan, prepared route)``: :meth:`plan`, then
+        :func:`~shovel.planning.control.controller.prepare_route` with ``spec`` (the
+        controller's :class:`~shovel.planning.control.controller.RouteSpec`) in the worker,
+        within the same timeout; with ``obstacles`` (a field) the plan's field is that one
+        and the corridors are prepared around its boxes (a route planned with the
+        controller's clearance, issue 18)."""
+        return self.plan(prepare={"spec": spec, "max_work": max_work,
+                                  "obstacles": obstacles}, **kwargs)
 
     def plan(self, **kwargs: Any):
         """``plan(**kwargs)`` in the worker; its typed error re-raised here."""

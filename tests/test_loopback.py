@@ -85,13 +85,21 @@ def test_driver_axes_and_defaults(cfg):
         assert isinstance(r, Reading) and r.t == 0.0
         mid = (cfg.axes["z"].counts_min + cfg.axes["z"].counts_max) / 2
         assert abs(r.counts["z"] - mid) <= 1
+    # [driver.loopback] start: a plane position (field units) to power on at
+    d = LoopbackDriver(cfg, clock="stepped", start=[1.0, 16.0])
+    with d:
+        r = d.read()
+        for a, v in zip(cfg.plane, (1.0, 16.0), strict=True):
+            assert abs(r.counts[a] - cfg.axes[a].to_counts(v)) <= 1
+    with pytest.raises(InvalidConfig, match="outside its travel"):
+        LoopbackDriver(cfg, clock="stepped", start=[500.0, 16.0])
     d = LoopbackDriver(cfg, clock="stepped", axes=["z"], initial_counts={"z": -100})
     with d:
         assert d.read().counts == {"z": -100}
 
 
 def test_stepped_clock_moves_only_on_advance(cfg):
-    d = LoopbackDriver(cfg, clock="stepped")
+    d = LoopbackDriver(cfg, clock="stepped", command_timeout_s=0)   # no watchdog
     d.open()
     c0 = d.read().counts["shoulder"]
     d.write({"shoulder": 1.0})
@@ -101,6 +109,38 @@ def test_stepped_clock_moves_only_on_advance(cfg):
     assert r.t == pytest.approx(0.5) and r.counts["shoulder"] > c0 + 20
     with pytest.raises(InvalidConfig):
         LoopbackDriver(cfg).advance(0.1)
+
+
+@pytest.mark.parametrize("clock", ["stepped", "wall"])
+def test_amplifier_watchdog_zeroes_a_command_not_renewed(cfg, clock):
+    """No command for ``command_timeout_s``: the simulated amplifiers drop every input to
+    zero, as a real board's watchdog does (issue 14: a frozen loop must not leave its last
+    command applied); a command renewed in time keeps driving."""
+    import time
+
+    # on the wall clock the renewals are sleeps, late on a loaded machine: a timeout of
+    # 0.3 s there (the stepped clock tests the shipped 0.1 s exactly)
+    timeout = 0.1 if clock == "stepped" else 0.3
+
+    def run(renew: bool) -> float:
+        d = LoopbackDriver(cfg, clock=clock, command_timeout_s=timeout)
+        d.open()
+        c0 = d.read().counts["shoulder"]
+        for _ in range(40):                       # 1.2 s, renewed every 0.03 s or not
+            if renew or _ == 0:
+                d.write({"shoulder": 1.0})
+            if clock == "stepped":
+                d.advance(0.03)
+            else:
+                time.sleep(0.03)
+        moved = d.read().counts["shoulder"] - c0
+        assert (d.watchdog_trips > 0) is (not renew)
+        d.close()
+        return moved
+
+    renewed, frozen = run(True), run(False)
+    assert renewed > 60                            # ~1.2 s at full speed (77 counts/s)
+    assert frozen < 0.5 * renewed                  # it coasted from the timeout, not 1.2 s
 
 
 def test_stepped_runs_are_repeatable(cfg):
@@ -119,7 +159,7 @@ def test_stepped_runs_are_repeatable(cfg):
 def test_wall_clock_follows_real_time(cfg):
     import time
 
-    d = LoopbackDriver(cfg, clock="wall")
+    d = LoopbackDriver(cfg, clock="wall", command_timeout_s=0)    # one write, held 0.3 s
     d.open()
     r0 = d.read()
     d.write({"z": 1.0})

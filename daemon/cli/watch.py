@@ -73,6 +73,10 @@ def render(s: dict, rig: str) -> str:
                      f"{_num(g.get('length'), '{:.2f}')}  since {_duration(g.get('elapsed'))}")
     else:
         lines.append("goal       none")
+    f = s.get("field")
+    if isinstance(f, dict):
+        lines.append(f"field      {f.get('name')!r} version {f.get('version')}  "
+                     f"digest {str(f.get('digest') or '-')[:12]}")
     fault = s.get("fault")
     lines.append(f"faults {s.get('faults', 0)}" + (f"   FAULT: {fault}" if fault else "")
                  + ("   not homed" if s.get("homed") is False else ""))
