@@ -511,15 +511,34 @@ class Daemon:
         return reply
 
     def _plan_route(self, spec: Any, field: Any, start: Any, req: Any) -> tuple:
-        """The plan and its prepared route, from the planner process."""
-        return self.planner.plan_route(
-            spec, self.cfg.limits.max_route_work,
-            field=entry_field(field, start, self._travel),
-            start=np.asarray(start).tolist(), goal=req.target.tolist(),
-            margin=self.s.daemon.margin,
-            radius=self.s.daemon.radius if req.radius is None else req.radius,
-            turn=req.turn or self.s.daemon.turn, count_unpruned=False,
-            axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
+        """The plan and its prepared route, from the planner process.
+
+        Planned around the boxes grown by the margin and then by the controller's
+        clearance (its corridor tightening, ``spec.backoff``:
+        ``PlaneController.clearance``), its corridors prepared around the boxes grown by
+        the margin only, so the route lies inside every tightened corridor (issue 18: no
+        slack at the faces, no corner cut between samples, no livelock in a slot). Where
+        that plan does not exist (the rig, or the goal, within the clearance of a box; a
+        gap narrower than it) the plan around the margin alone, as before."""
+        from shovel.config.errors import PlannerFailed, PlanningError, PlanningTimeout
+        from shovel.planning.control.controller import room_for_control
+
+        kw = dict(start=np.asarray(start).tolist(), goal=req.target.tolist(),
+                  radius=self.s.daemon.radius if req.radius is None else req.radius,
+                  turn=req.turn or self.s.daemon.turn, count_unpruned=False,
+                  axis_limits=space_of(len(self.cfg.plane)).axis_limits(self.cfg))
+        base = entry_field(field, start, self._travel)
+        margin = self.s.daemon.margin
+        work = self.cfg.limits.max_route_work
+        grown = base.grown(margin)
+        try:
+            return self.planner.plan_route(spec, work, obstacles=grown, margin=0.0,
+                                           field=room_for_control(grown, spec.backoff), **kw)
+        except (PlanningTimeout, PlannerFailed):
+            raise
+        except PlanningError:           # no route with the room: the margin's, below
+            pass
+        return self.planner.plan_route(spec, work, field=base, margin=margin, **kw)
 
     def _goal_field(self, req: Any) -> dict | None:
         """A goal's own field: None if it is the active one; else the reply of replacing

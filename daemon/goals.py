@@ -202,8 +202,12 @@ def _planner_main(conn, nice: int, parent: int | None = None) -> None:
             try:
                 result = plan(**kwargs)
                 if prepare is not None:
+                    from dataclasses import replace
+
                     from shovel.planning.control.controller import prepare_route
 
+                    if prepare.get("obstacles") is not None:   # corridors around these
+                        result = replace(result, field=prepare["obstacles"])
                     result = (result, prepare_route(result, prepare["spec"],
                                                     prepare["max_work"]))
                 reply = ("ok", result)
@@ -250,12 +254,16 @@ class PlannerProcess:
         tag, _ = self._conn.recv()
         self._ready = tag == "ready"
 
-    def plan_route(self, spec: Any, max_work: int | None, **kwargs: Any):
+    def plan_route(self, spec: Any, max_work: int | None, obstacles: Any = None,
+                   **kwargs: Any):
         """``(plan, prepared route)``: :meth:`plan`, then
         :func:`~shovel.planning.control.controller.prepare_route` with ``spec`` (the
         controller's :class:`~shovel.planning.control.controller.RouteSpec`) in the worker,
-        within the same timeout."""
-        return self.plan(prepare={"spec": spec, "max_work": max_work}, **kwargs)
+        within the same timeout; with ``obstacles`` (a field) the plan's field is that one
+        and the corridors are prepared around its boxes (a route planned with the
+        controller's clearance, issue 18)."""
+        return self.plan(prepare={"spec": spec, "max_work": max_work,
+                                  "obstacles": obstacles}, **kwargs)
 
     def plan(self, **kwargs: Any):
         """``plan(**kwargs)`` in the worker; its typed error re-raised here."""

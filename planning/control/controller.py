@@ -33,9 +33,9 @@ from shovel.config.validate import number, read_table
 from shovel.planning.control.corridor import Corridors, route_corridors
 from shovel.planning.control.estimator import KalmanFilter, rest_state
 from shovel.planning.control.models import AxisModel, load_models
-from shovel.planning.control.mpc import PlaneMPC
+from shovel.planning.control.mpc import PlaneMPC, plane_mpc
 from shovel.planning.control.reduction import controller_models
-from shovel.planning.control.reference import _steps, horizon_corners, reference_points
+from shovel.planning.control.reference import _steps, plan_horizon, route_steps
 
 
 @dataclass
@@ -255,9 +255,12 @@ class PlaneController:
                                                   s.kalman_disturbance_std)
         self.hold_gain = {a: _lq_gain(self._disc[a], 1.0 / self.upc[a] ** 2, 30.0)
                           for a in self.held}
+        # the rest state is linear in the output: the held axes' targets per unit
+        self._rest_unit = {a: rest_state(self._disc[a], 1.0) for a in self.held}
         self._dt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         # late steps: the ZOH block at a fine step, raised to a power (_filter_matrices)
         self._fine = {a: self._fine_block(a) for a in self.axes}
+        self._filter_block()
 
     def _limits(self, cfg: RigConfig) -> None:
         """Input and rate bounds; each axis's travel per step (the references' spacing,
@@ -277,6 +280,7 @@ class PlaneController:
         self.backoff = np.array([0.5 * abs(self.gain[a]) * self.u_lim * self.dt
                                  + s.backoff_counts * self.upc[a] for a in P])
         self.tolerance = np.array([s.arrive_tolerance_counts * self.upc[a] for a in P])
+        self._slack_tol = 1e-6 * float(np.max(self.step_distance))
         em = s.endstop_margin_counts
         lo = np.array([self.to_units[a](cfg.axes[a].counts_min + em) for a in P])
         hi = np.array([self.to_units[a](cfg.axes[a].counts_max - em) for a in P])
@@ -285,10 +289,22 @@ class PlaneController:
         self.axis_box = np.stack([lo, hi])
         self.obstacle_rows = s.corridor_rows
 
+    @property
+    def clearance(self) -> np.ndarray:
+        """Per plane axis, the room the corridors take off every obstacle (the
+        tightening: half a step's travel at full input plus the encoder quantization and
+        ``backoff_counts``, §6, fig. 6.1). A route planned around the obstacles grown by
+        it (:func:`room_for_control`) lies inside every tightened corridor; a route that
+        touches the obstacles (margin 0) does not, the QP then lives on its slack
+        (one per step, shared by every row) and the motion between samples could cut a
+        corner by a fraction of a count (``shovel study weights``: W3, real plant)."""
+        return self.backoff.copy()
+
     def _clear_route(self) -> None:
         """No route yet: hold where the first reading says, every input at zero."""
         self.waypoints: np.ndarray | None = None
         self.corridors: Corridors | None = None
+        self._corr_gen = getattr(self, "_corr_gen", 0) + 1
         self.leg = 0
         self.mode = "hold"
         self.hold_point: np.ndarray | None = None
@@ -312,11 +328,12 @@ class PlaneController:
         self._rows_in_use = rows
 
     def _new_mpc(self, rows: int) -> PlaneMPC:
+        """The QP in the form ``[mpc] form`` asks for (:func:`~.mpc.plane_mpc`)."""
         P = self.plane
-        return PlaneMPC([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
-                         for a in P], self.settings, rows + 2 * len(P), self.step_distance,
-                        np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
-                        np.array([self.rate_max[a] for a in P]))
+        return plane_mpc([(self.filters[a].Az, self.filters[a].Bz, self.filters[a].Cz)
+                          for a in P], self.settings, rows + 2 * len(P), self.step_distance,
+                         np.full(len(P), -self.u_lim), np.full(len(P), self.u_lim),
+                         np.array([self.rate_max[a] for a in P]))
 
     def route_spec(self) -> RouteSpec:
         """What :func:`prepare_route` needs of this controller."""
@@ -364,7 +381,9 @@ class PlaneController:
             else:
                 self._build_mpc(route.rows)
         self.waypoints = route.waypoints
+        self._along = route_steps(route.waypoints, self.step_distance)
         self.corridors = route.corridors
+        self._corr_gen += 1
         self.leg = 0
         self.mode = "follow"
 
@@ -417,8 +436,38 @@ class PlaneController:
             self._dt_cache[key] = (Az, np.vstack([P[:n, n:], [[0.0]]]))
         return self._dt_cache[key]
 
+    def _filter_block(self) -> None:
+        """Every axis's filter step as one affine map (the on-time step's whole update):
+        ``z+ = (I - L C)(Az z + Bz u) + L y`` stacked block-diagonally over the axes."""
+        blocks = []
+        for a in self.axes:
+            f = self.filters[a]
+            K = np.eye(f.Az.shape[0]) - f.L @ f.Cz
+            blocks.append((K @ f.Az, K @ f.Bz[:, 0], f.L[:, 0]))
+        n = sum(b[0].shape[0] for b in blocks)
+        M, N, L = np.zeros((n, n)), np.zeros((n, len(blocks))), np.zeros((n, len(blocks)))
+        self._zslices, r = [], 0
+        for i, (Ma, Na, La) in enumerate(blocks):
+            k = Ma.shape[0]
+            M[r:r + k, r:r + k], N[r:r + k, i], L[r:r + k, i] = Ma, Na, La
+            self._zslices.append(slice(r, r + k))
+            r += k
+        self._fblock = (M, N, L)
+        ax = [self.cfg.axes[a] for a in self.axes]
+        self._zero = np.array([c.zero_counts for c in ax], dtype=float)
+        self._upc_v = np.array([c.units_per_count for c in ax], dtype=float)
+
     def _estimate(self, counts: Mapping[str, float], dt: float) -> None:
         late = abs(dt - self.dt) > 0.01 * self.dt
+        if not late:
+            M, N, L = self._fblock
+            y = (np.array([counts[a] for a in self.axes], dtype=float) - self._zero) \
+                * self._upc_v
+            u = np.array([self.u_prev[a] for a in self.axes])
+            z = M @ np.concatenate([self.filters[a].z for a in self.axes]) + N @ u + L @ y
+            for a, sl in zip(self.axes, self._zslices, strict=True):
+                self.filters[a].z = z[sl]
+            return
         for a in self.axes:
             f = self.filters[a]
             y = self.to_units[a](float(counts[a]))
@@ -443,25 +492,33 @@ class PlaneController:
         horizon = self.settings.horizon
         while self.leg < last:
             c = self.waypoints[self.leg + 1]
-            steps = float(_steps(c - p, self.step_distance))
-            inside = bool(self.corridors.contains(self.leg + 1, p, tol=1e-9)[0])
+            steps = float(np.max(np.abs(c - p) / self.step_distance))
             best_leg, best, stall = getattr(self, "_progress", (-1, np.inf, 0))
             stall = 0 if best_leg != self.leg or steps < best else stall + 1
             self._progress = (self.leg, min(steps, best) if best_leg == self.leg else steps,
                               stall)
             stalled = stall >= horizon and steps <= near + horizon
-            if steps <= 1.0 or (inside and (steps <= near or stalled)):
+            # the corridor test only where it can decide (it is the costly part)
+            if steps <= 1.0 or ((steps <= near or stalled) and
+                                self._inside(self.leg + 1, p)):
                 self.leg += 1
             else:
                 break
+
+    def _inside(self, leg: int, p: np.ndarray) -> bool:
+        """Whether ``p`` satisfies every row of leg ``leg``'s corridor."""
+        c = self.corridors
+        return bool(np.all(c.normals[leg] @ p <= c.offsets[leg] + 1e-9))
 
     def _plan_step(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
         Np = self.settings.horizon
         if self.mode == "follow" and self.waypoints is not None:
             self._advance(p)
-            remaining = self.waypoints[self.leg + 1:]
-            refs = reference_points(remaining, self.method, p, self.step_distance, Np)
-            legs = self.leg + horizon_corners(remaining, p, self.step_distance, Np)
+            k = self.leg + 1
+            along = self._along[k:] - self._along[k]
+            refs, corners = plan_horizon(self.waypoints[k:], along, p, self.step_distance,
+                                         Np, self.method)
+            legs = self.leg + corners
             corr = self.corridors
         else:
             if self.hold_point is None:
@@ -475,8 +532,14 @@ class PlaneController:
                                        np.zeros((0, len(p))), self.axis_box,
                                        self._rows_in_use, self.backoff)
                 self.corridors = corr
+                self._corr_gen += 1
                 legs = np.zeros(Np, dtype=int)
-        return refs, corr.normals[legs], corr.offsets[legs], (id(corr),) + tuple(legs)
+        # which corridors (a count, never an id() a new object may reuse) and legs
+        key = (self._corr_gen, legs.tobytes())
+        if key != getattr(self, "_legs_key", None):   # the legs in force changed
+            self._legs_key = key
+            self._legs_rows = corr.normals[legs], corr.offsets[legs]
+        return refs, self._legs_rows[0], self._legs_rows[1], key
 
     def _brake(self) -> np.ndarray:
         """Fallback inputs: the last good sequence shifted, then a ramp down to zero."""
@@ -524,25 +587,36 @@ class PlaneController:
         inputs = {a: float(u[i]) for i, a in enumerate(P)}
         for a in self.held:
             f = self.filters[a]
-            target = rest_state(self._disc[a], self.setpoint.get(a, 0.0))
+            target = self._rest_unit[a] * self.setpoint.get(a, 0.0)
             v = float(-(self.hold_gain[a] @ (f.x - target))[0]) - f.disturbance
-            prev = self.u_prev[a]
-            v = prev + float(np.clip(v - prev, -self.rate_max[a], self.rate_max[a]))
-            inputs[a] = float(np.clip(v, -self.u_lim, self.u_lim))
+            prev, rate = self.u_prev[a], self.rate_max[a]
+            v = prev + min(max(v - prev, -rate), rate)
+            inputs[a] = min(max(v, -self.u_lim), self.u_lim)
         self.u_prev = dict(inputs)
         goal = self.waypoints[-1] if self.waypoints is not None and self.mode == "follow" \
             else (self.hold_point if self.hold_point is not None else p)
         t2 = time.perf_counter()
         slack = 0.0 if sol is None or not sol.ok else sol.slack
+        off = p - goal
         return ControlStep(
             inputs=inputs, plane=p, reference=refs,
             solve_ms=0.0 if sol is None else sol.solve_ms,
             estimate_ms=1e3 * (t1 - t0),
             status=status, fallback=fallback,
-            slack_active=bool(slack > 1e-6 * float(np.max(self.step_distance))),
-            arrived_distance=float(np.linalg.norm(p - goal)),
+            slack_active=slack > self._slack_tol,
+            arrived_distance=math.sqrt(float(off @ off)),
             update_ms=0.0 if sol is None else sol.update_ms, step_ms=1e3 * (t2 - t0),
             slack=slack, iterations=0 if sol is None else sol.iterations, leg=self.leg,
-            arrived=bool(np.all(np.abs(p - goal) <= self.tolerance)),
+            arrived=bool((np.abs(off) <= self.tolerance).all()),
             predicted=None if sol is None else sol.predicted,
             disturbance={a: self.filters[a].disturbance for a in self.axes}, detail=detail)
+
+
+def room_for_control(field: Any, clearance: np.ndarray) -> Any:
+    """``field`` with every box grown by ``clearance`` per axis, for the planner only:
+    the controller follows the route so planned inside corridors of the field's own
+    boxes, tightened by the same amount (:attr:`PlaneController.clearance`)."""
+    c = np.asarray(clearance, dtype=float)
+    if field is None or np.asarray(field.mins).shape[0] == 0 or not np.any(c > 0):
+        return field
+    return replace(field, mins=np.asarray(field.mins) - c, maxs=np.asarray(field.maxs) + c)
