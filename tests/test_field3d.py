@@ -79,12 +79,15 @@ def test_error_falls_as_the_spacing_shrinks_and_stays_within_k_h():
     f = load_field("over-the-wall-3d")
     errors = []
     for h in (8, 4, 2, 1, 0.5, 0.25, 0.125):
-        p = plan(f, edge_spacing=h)
+        p = plan(f, edge_spacing=h, slide=False)      # the graph's own route
         err = p.length - WALL_LENGTH
         assert -1e-12 <= err <= 2 * h            # k = 2 bends inside edges
         errors.append(err)
     assert all(b <= a + 1e-12 for a, b in zip(errors, errors[1:], strict=False))  # nested
     assert errors[-1] < errors[0] / 100
+    # the bends slid along the top edges: the unfolded length at any spacing
+    for h in (8, 1, None):
+        assert abs(plan(f, edge_spacing=h).length - WALL_LENGTH) < 1e-9
 
 
 @pytest.mark.slow   # against a sampling oracle
@@ -96,11 +99,11 @@ def test_bound_against_a_fine_reference_on_random_fields():
         size = rng.uniform(1.5, 3, (n, 3))
         f = field([(a.tolist(), (a + s).tolist()) for a, s in zip(lo, size, strict=True)],
                   [0.2, 0.3, 0.1], [9.7, 9.9, 9.8], [0, 0, 0, 10, 10, 10])
-        ref = plan(f, edge_spacing=1 / 8, count_unpruned=False)
+        ref = plan(f, edge_spacing=1 / 8, count_unpruned=False, slide=False)
         k = ref.bends_on_edges
         previous = math.inf
         for h in (4, 2, 1, 0.5):
-            length = plan(f, edge_spacing=h, count_unpruned=False).length
+            length = plan(f, edge_spacing=h, count_unpruned=False, slide=False).length
             assert length - ref.length <= k * h + 1e-9
             assert length <= previous + 1e-12        # nested node sets: never longer
             previous = length

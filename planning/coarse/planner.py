@@ -75,13 +75,22 @@ class Plan:
         return waypoints
 
     @staticmethod
+    def refine(waypoints: np.ndarray, field: Field) -> np.ndarray:
+        """The graph route's bends improved off the graph (in the plane, where routes bend
+        only at corners, they are already exact)."""
+        return waypoints
+
+    @staticmethod
     def no_route_hint(graph: VisibilityGraph) -> str:
         """What to add to the message when the graph joins no route."""
         return ""
 
     @classmethod
-    def found(cls, route_nodes: list[int], **fields: Any) -> Plan:
-        """The plan of a route through ``route_nodes`` of ``fields["graph"]``."""
+    def found(cls, route_nodes: list[int], graph_length: float = 0.0,
+              **fields: Any) -> Plan:
+        """The plan of a route through ``route_nodes`` of ``fields["graph"]``
+        (``graph_length``: the route's length through the graph's nodes, before
+        :meth:`refine`)."""
         return cls(**fields)
 
 
@@ -120,7 +129,7 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
          radius: float = 0.0, turn: str = "circle", axis_limits: Any = None,
          keep_unpruned: bool = False, count_unpruned: bool = True,
          prune: bool = True, eps: float | None = None, edge_spacing: float | None = None,
-         **kw: Any) -> Plan:
+         slide: bool = True, **kw: Any) -> Plan:
     """Plan the shortest collision-free route from ``start`` to ``goal`` (§4.1-4.2).
 
     Parameters
@@ -142,6 +151,9 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
         (default: every edge in
         :data:`~shovel.planning.coarse.visibility3d.DEFAULT_PIECES` pieces; ``inf``:
         corners only). Unused in the plane, where routes bend only at corners.
+    slide : 3D fields without a turning limit: slide the route's bends along their box
+        edges to the shortest route of its edge sequence
+        (:mod:`~shovel.planning.coarse.slide3d`); False keeps the graph's bends.
 
     Raises
     ------
@@ -181,8 +193,11 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
                             smooth_length=route.smooth_length, radius=radius,
                             turning=route, **common)
     waypoints = result.bends(_drop_repeats(graph.points[path]))
+    graph_length = polyline_length(waypoints)
+    if slide:
+        waypoints = result.bends(result.refine(waypoints, grown))
     length = polyline_length(waypoints)
-    return result.found(path, waypoints=waypoints, length=length,
+    return result.found(path, waypoints=waypoints, length=length, graph_length=graph_length,
                         segments=line_segments(waypoints), smooth_length=length, **common)
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from shovel.planning.coarse.field import Field
 from shovel.planning.coarse.planner import Plan
 from shovel.planning.coarse.visibility import VisibilityGraph
 from shovel.planning.coarse.visibility3d import Nodes3D
@@ -33,12 +34,15 @@ class Plan3D(Plan):
     edge_spacing_rule : the spacing rule in words.
     edge_nodes : nodes inside box edges (not corners).
     bends_on_edges : the route's waypoints that lie inside box edges.
+    graph_length : the route's length through the graph's nodes, before its bends were
+        slid along their edges (:mod:`.slide3d`; equal to ``length`` when not slid).
     """
 
     edge_spacing: float = math.inf
     edge_spacing_rule: str = ""
     edge_nodes: int = 0
     bends_on_edges: int = 0
+    graph_length: float = 0.0
 
     def to_json(self) -> dict:
         out = super().to_json()
@@ -48,6 +52,7 @@ class Plan3D(Plan):
         out["edge_spacing_rule"] = self.edge_spacing_rule
         out["edge_nodes"] = int(self.edge_nodes)
         out["bends_on_edges"] = int(self.bends_on_edges)
+        out["graph_length"] = float(self.graph_length or self.length)
         return out
 
     @staticmethod
@@ -56,14 +61,24 @@ class Plan3D(Plan):
         return merge_straight(waypoints)
 
     @staticmethod
+    def refine(waypoints: np.ndarray, field: Field) -> np.ndarray:
+        """The bends inside box edges slid along them to the shortest route of the edge
+        sequence, every leg kept free (:func:`.slide3d.slide_bends`)."""
+        from shovel.planning.coarse.slide3d import slide_bends
+
+        return slide_bends(waypoints, field)
+
+    @staticmethod
     def no_route_hint(graph: VisibilityGraph) -> str:
         return (f" through the 3D graph ({graph.node_set.describe()}; a finer "
                 f"--edge-spacing may find one)")
 
     @classmethod
-    def found(cls, route_nodes: list[int], **fields: Any) -> Plan3D:
+    def found(cls, route_nodes: list[int], graph_length: float = 0.0,
+              **fields: Any) -> Plan3D:
         nodes = fields["graph"].node_set
-        return cls(**fields, edge_spacing=nodes.spacing, edge_spacing_rule=nodes.describe(),
+        return cls(**fields, graph_length=graph_length or fields["length"],
+                   edge_spacing=nodes.spacing, edge_spacing_rule=nodes.describe(),
                    edge_nodes=int(nodes.on_edge.sum()),
                    bends_on_edges=_bends_on_edges(route_nodes, nodes))
 

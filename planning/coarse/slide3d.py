@@ -1,0 +1,152 @@
+"""Slide a 3D route's bends along their box edges to the shortest route of its edge sequence.
+
+Beyond the report (§8; its routes bend at corners, §4.1). The 3D graph (:mod:`.visibility3d`)
+puts nodes only at points cut along the box edges, so its route bends near, not at, the
+points where the angle of arrival equals the angle of departure. With the sequence of
+edges fixed, the route's length
+
+    L(t) = sum_i |x_{i+1}(t_{i+1}) - x_i(t_i)|,   x_i(t) = a_i + t (b_i - a_i),  t_i in [0, 1],
+
+is a sum of norms of affine maps of ``t``, so it is **convex** in ``t``: every local
+minimum is the shortest route along that edge sequence. The minimum is found by
+block coordinate sweeps: with its two neighbours fixed, a bend's best place on its edge
+is closed-form (unfold the two legs into one plane round the edge line: the point that
+divides the neighbours' positions along the line in the ratio of their distances from
+it), clamped to the edge. The odd bends are independent given the even ones, so each
+sweep moves all odd bends, then all even bends, in one vectorized step.
+
+The slid route is then tested with the exact segment test
+(:func:`~shovel.planning.coarse.visibility.segments_clear`): a leg that grazes a box it
+does not bend at may enter it when its ends move (the case the edge-subdivision bound does
+not cover, docs/field3d.md). The bends at the ends of such a leg are put back to their
+graph positions and held there, the others slid again, until every leg is free (at worst
+the graph's own route, which is free).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shovel.planning.coarse.boxes import solid_boxes
+from shovel.planning.coarse.field import Field
+from shovel.planning.coarse.planner import polyline_length
+
+#: Sweeps at most, and the stop: no bend moved more than this fraction of the route length.
+MAX_SWEEPS = 400
+STEP_TOL = 1e-10
+
+
+def bend_edges(points: np.ndarray, field: Field) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The box edge each point lies inside: ``(a, b, ok)`` with ``a, b`` (P, 3) the edge's
+    ends (clipped to the bounds) and ``ok`` whether the point lies inside an edge of a
+    solid box (not at its ends). Of several such edges the first box's is taken."""
+    lo, hi = solid_boxes(field.mins, field.maxs)
+    p = points[:, None, :]
+    on_face = (p == lo[None]) | (p == hi[None])                      # (P, n, 3)
+    strictly = (p > lo[None]) & (p < hi[None])
+    a, b = points.copy(), points.copy()
+    ok = np.zeros(points.shape[0], dtype=bool)
+    for k in range(3):
+        others = [o for o in range(3) if o != k]
+        hit = strictly[..., k] & on_face[..., others[0]] & on_face[..., others[1]]
+        rows = np.nonzero(hit.any(axis=1) & ~ok)[0]
+        if not rows.size:
+            continue
+        box = np.argmax(hit[rows], axis=1)
+        e0, e1 = lo[box, k], hi[box, k]
+        if field.bounds is not None:
+            e0 = np.maximum(e0, field.bounds[0][k])
+            e1 = np.minimum(e1, field.bounds[1][k])
+        a[rows, k], b[rows, k] = e0, e1
+        ok[rows] = True
+    return a, b, ok
+
+
+def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
+                         free: np.ndarray) -> np.ndarray:
+    """The route ``w`` (K, 3) with its ``free`` waypoints moved along their edges
+    ``a -> b`` (axis-parallel) to the shortest route of the fixed edge sequence (module
+    docstring); the ends and the other waypoints stay."""
+    w = np.array(w, dtype=float)
+    idx = np.nonzero(free)[0]
+    if not idx.size:
+        return w
+    d = b[idx] - a[idx]
+    length = np.linalg.norm(d, axis=1)
+    usable = length > 0
+    idx, d, length = idx[usable], d[usable], length[usable]
+    if not idx.size:
+        return w
+    u = d / length[:, None]
+    a0 = a[idx]
+    scale = max(polyline_length(w), 1e-300)
+    groups = [g for g in (np.arange(0, idx.size, 2), np.arange(1, idx.size, 2)) if g.size]
+    for _ in range(MAX_SWEEPS):
+        moved = 0.0
+        for g in groups:
+            k = idx[g]
+            prev, nxt = w[k - 1], w[k + 1]
+            sp = np.einsum("ij,ij->i", prev - a0[g], u[g])        # along the line
+            sq = np.einsum("ij,ij->i", nxt - a0[g], u[g])
+            rp = np.linalg.norm(prev - a0[g] - sp[:, None] * u[g], axis=1)   # from it
+            rq = np.linalg.norm(nxt - a0[g] - sq[:, None] * u[g], axis=1)
+            both = rp + rq
+            cur = np.einsum("ij,ij->i", w[k] - a0[g], u[g])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = np.where(both > 0, sp + (sq - sp) * rp / both, cur)
+            s = np.clip(s, 0.0, length[g])
+            new = a0[g] + s[:, None] * u[g]
+            moved = max(moved, float(np.max(np.abs(s - cur))))
+            w[k] = new
+        if moved <= STEP_TOL * scale:
+            break
+    return w
+
+
+def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
+    """The route ``waypoints`` (K, 3) of a 3D plan with every bend that lies inside a box
+    edge slid along it to the shortest route of its edge sequence, keeping every leg free
+    (module docstring). Bends at corners, the start and the goal stay."""
+    from shovel.planning.coarse.visibility import segments_clear
+
+    w0 = np.asarray(waypoints, dtype=float)
+    if w0.shape[0] < 3:
+        return w0
+    a, b, on_edge = bend_edges(w0, field)
+    free = on_edge.copy()
+    free[0] = free[-1] = False
+    best, best_length = w0, polyline_length(w0)
+    for _ in range(w0.shape[0]):
+        if not free.any():
+            break
+        w = shortest_along_edges(w0, a, b, free)
+        clear = segments_clear(w[:-1], w[1:], field)
+        if clear.all():
+            length = polyline_length(w)
+            return w if length <= best_length else best
+        # the longest free step towards it: the length is convex along w0 -> w, so
+        # every step shortens the route (all steps tested in one call)
+        blend = _longest_free_step(w0, w, field)
+        if blend is not None and polyline_length(blend) < best_length:
+            best, best_length = blend, polyline_length(blend)
+        bad = np.nonzero(~clear)[0]
+        free[bad] = False                 # hold both ends of a blocked leg where they were
+        free[bad + 1] = False
+    return best
+
+
+#: Steps tried from the graph route towards a slid route that is not free.
+_STEPS = np.arange(15, 0, -1) / 16.0
+
+
+def _longest_free_step(w0: np.ndarray, w: np.ndarray, field: Field) -> np.ndarray | None:
+    """``w0 + s (w - w0)`` for the largest ``s`` of :data:`_STEPS` whose legs are all
+    free (every leg tested exactly), or None."""
+    from shovel.planning.coarse.visibility import segments_clear
+
+    routes = w0[None] + _STEPS[:, None, None] * (w - w0)[None]          # (S, K, 3)
+    p = routes[:, :-1].reshape(-1, 3)
+    q = routes[:, 1:].reshape(-1, 3)
+    ok = segments_clear(p, q, field).reshape(len(_STEPS), -1).all(axis=1)
+    first = np.nonzero(ok)[0]
+    return routes[first[0]] if first.size else None
