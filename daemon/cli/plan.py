@@ -10,6 +10,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+#: Seconds a plan runs before it says so and shows its progress (phase and fraction on
+#: stderr: a bar on a terminal, lines otherwise; daemon/cli/progress.py).
+PROGRESS_AFTER = 3.0
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -76,11 +80,12 @@ def run(args: argparse.Namespace) -> int:
     from shovel.daemon.cli.progress import saying
 
     try:
-        with saying("shovel plan", f"planning {field.name} ({field.n} obstacles)", after=3.0):
+        with saying("shovel plan", f"planning {field.name} ({field.n} obstacles)",
+                    after=PROGRESS_AFTER) as progress:
             result = plan(field, start=args.start, goal=args.goal, margin=args.margin,
                           radius=args.radius, turn=args.turn, axis_limits=limits,
                           keep_unpruned=bool(args.plot) and space.keep_unpruned,
-                          edge_spacing=args.edge_spacing)
+                          edge_spacing=args.edge_spacing, progress=progress)
     except PlanningError as e:
         # a picture of why (e.g. fig. 4.7, the start inside a block) when asked for one
         if args.plot and not isinstance(e, InvalidField):

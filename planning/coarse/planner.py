@@ -24,7 +24,7 @@ from shovel.planning.coarse.field import Field, check_endpoints, check_radius
 from shovel.planning.coarse.search import dijkstra
 from shovel.planning.coarse.space import space_of
 from shovel.planning.coarse.turning import turn_shape
-from shovel.planning.coarse.visibility import VisibilityGraph, visibility_graph
+from shovel.planning.coarse.visibility import Progress, VisibilityGraph, visibility_graph
 
 
 @dataclass
@@ -129,7 +129,7 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
          radius: float = 0.0, turn: str = "circle", axis_limits: Any = None,
          keep_unpruned: bool = False, count_unpruned: bool = True,
          prune: bool = True, eps: float | None = None, edge_spacing: float | None = None,
-         slide: bool = True, **kw: Any) -> Plan:
+         slide: bool = True, progress: Progress | None = None, **kw: Any) -> Plan:
     """Plan the shortest collision-free route from ``start`` to ``goal`` (§4.1-4.2).
 
     Parameters
@@ -154,6 +154,9 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     slide : 3D fields without a turning limit: slide the route's bends along their box
         edges to the shortest route of its edge sequence
         (:mod:`~shovel.planning.coarse.slide3d`); False keeps the graph's bends.
+    progress : called ``progress(phase, fraction)`` as the plan goes: the visibility
+        graph's fraction of node pairs done, then the search (and the turning search) at 0 and 1
+        (for long plans, shown by the CLI).
 
     Raises
     ------
@@ -170,14 +173,18 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     grown, s, g = resolve_endpoints(grown, start, goal)
     check_endpoints(grown, s, g)
     graph = visibility_graph(grown, s, g, prune=prune, eps=eps, keep_unpruned=keep_unpruned,
-                             count_unpruned=count_unpruned, spacing=edge_spacing)
+                             count_unpruned=count_unpruned, spacing=edge_spacing,
+                             progress=progress)
+    say = progress if progress is not None else (lambda phase, fraction: None)
     result = space.plan_class
+    say("search", 0.0)
     try:
         path, _ = dijkstra(graph, graph.start, graph.goal)
     except NoPath:
         grown_note = f" with the obstacles grown by {grown.margin:g}" if grown.margin else ""
         raise NoPath(f"{field.source}: no collision-free route from {_fmt(s)} to "
                      f"{_fmt(g)}{grown_note}{result.no_route_hint(graph)}") from None
+    say("search", 1.0)
     if not prune:
         edges_pruned = 0
     elif graph.edges_unpruned < 0:      # not counted (count_unpruned=False)
@@ -187,7 +194,9 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     common = dict(nodes=graph.n_nodes, edges=graph.edges_unpruned, edges_pruned=edges_pruned,
                   graph=graph, field=grown)
     if shape is not None:   # turning limits: the modified reverse Dijkstra (§4.3-4.5)
+        say("turning search", 0.0)
         route = space.turning_dijkstra(graph, grown, shape)
+        say("turning search", 1.0)
         return result.found(route.nodes, waypoints=result.bends(route.waypoints),
                             length=route.length, segments=route.segments,
                             smooth_length=route.smooth_length, radius=radius,

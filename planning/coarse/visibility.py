@@ -79,6 +79,12 @@ REL_TOL = 1e-9
 #: matrices in the cache (measured fastest in both dimensions, bench/planner*.py).
 SOURCE_ROWS = 128
 
+#: ``progress(phase, fraction)``: how far a long computation is (the CLI shows it,
+#: ``daemon/cli/progress.py``); pure code only calls it.
+Progress = Callable[[str, float], None]
+#: The phase name of the graph's pairs.
+GRAPH_PHASE = "visibility graph"
+
 
 @dataclass(frozen=True)
 class Adjacency:
@@ -232,8 +238,8 @@ def bounded_seams(pieces: GraphPieces, field: Field, mins: np.ndarray,
 
 def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: bool = True,
                      eps: float | None = None, keep_unpruned: bool = False,
-                     count_unpruned: bool = True,
-                     spacing: float | None = None) -> VisibilityGraph:
+                     count_unpruned: bool = True, spacing: float | None = None,
+                     progress: Progress | None = None) -> VisibilityGraph:
     """The visibility graph of ``field`` with ``start`` and ``goal`` (§4.1, fig. 4.1).
 
     Parameters
@@ -253,6 +259,8 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
     spacing : in a 3D field the spacing of the points along the box edges
         (:func:`~shovel.planning.coarse.visibility3d.edge_points`); unused in the plane,
         where shortest routes bend only at corners.
+    progress : called ``progress("visibility graph", fraction)`` after each block of
+        source rows, with the fraction of the node pairs done (for a long 3D plan).
 
     Returns
     -------
@@ -270,7 +278,7 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
     terminal[:2] = True
     test_all = count_unpruned or keep_unpruned or not (prune and eps is None)
     edges, kept = _visible_pairs(points, blocked, terminal, mins, maxs, seams,
-                                 REL_TOL * field.scale(), pieces, test_all)
+                                 REL_TOL * field.scale(), pieces, test_all, progress)
     if prune and eps is not None:
         kept = keep_by_extension(points, edges, terminal, eps, lambda p, q: segments_clear(
             p, q, field, check_bounds=False, seams=seams))
@@ -287,7 +295,8 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
 
 def _visible_pairs(points: np.ndarray, blocked: np.ndarray, terminal: np.ndarray,
                    mins: np.ndarray, maxs: np.ndarray, seams: Any, tol: float,
-                   pieces: GraphPieces, test_all: bool) -> tuple[np.ndarray, np.ndarray]:
+                   pieces: GraphPieces, test_all: bool,
+                   progress: Progress | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The visible node pairs ``(i, j)``, ``i < j``, in order, and whether each survives the
     exact pruning (its ends' direction tables), block by block of source rows.
 
@@ -305,8 +314,11 @@ def _visible_pairs(points: np.ndarray, blocked: np.ndarray, terminal: np.ndarray
                                 (2 * BLOCK_ELEMENTS) // max(1, n_pts), SOURCE_ROWS,
                                 pieces.max_sources))
     edges_all, kept_all = [], []
+    total_pairs = max(1, n_pts * (n_pts - 1) // 2)
     for a in range(0, n_pts - 1, rows_per_block):
         b = min(n_pts - 1, a + rows_per_block)
+        if progress is not None:      # the pairs of the rows before this block are done
+            progress(GRAPH_PHASE, 1.0 - (n_pts - a) * (n_pts - a - 1) / 2 / total_pairs)
         # pairs (i, j), i in rows [a, b), j > i, as a (rows, columns a+1 ...) matrix
         code = pair_codes(points[a:b, None, :], points[None, a + 1:, :])
         back = top - code
@@ -336,6 +348,8 @@ def _visible_pairs(points: np.ndarray, blocked: np.ndarray, terminal: np.ndarray
         kept_all.append(keep[vis])
     edges = np.concatenate(edges_all) if edges_all else np.zeros((0, 2), np.int64)
     kept = np.concatenate(kept_all) if kept_all else np.zeros(0, bool)
+    if progress is not None:
+        progress(GRAPH_PHASE, 1.0)
     return edges, kept
 
 
