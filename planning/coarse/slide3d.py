@@ -9,11 +9,15 @@ edges fixed, the route's length
 
 is a sum of norms of affine maps of ``t``, so it is **convex** in ``t``: every local
 minimum is the shortest route along that edge sequence. The minimum is found by
-block coordinate sweeps: with its two neighbours fixed, a bend's best place on its edge
-is closed-form (unfold the two legs into one plane round the edge line: the point that
-divides the neighbours' positions along the line in the ratio of their distances from
-it), clamped to the edge. The odd bends are independent given the even ones, so each
-sweep moves all odd bends, then all even bends, in one vectorized step.
+block coordinate sweeps and Newton steps. With its two neighbours fixed, a bend's best
+place on its edge is closed-form (unfold the two legs into one plane round the edge line:
+the point that divides the neighbours' positions along the line in the ratio of their
+distances from it), clamped to the edge; the odd bends are independent given the even
+ones, so each sweep moves all odd bends, then all even bends, in one vectorized step.
+Sweeps alone converge only linearly on a strongly coupled chain, so after two of them
+projected Newton steps move the whole chain (the Hessian in the positions along the edges
+is tridiagonal; bends held at an edge's end by the gradient stay; a step is halved until
+the route is shorter), and sweeps finish (and stand in where Newton cannot step).
 
 The slid route is then tested with the exact segment test
 (:func:`~shovel.planning.coarse.visibility.segments_clear`): a leg that grazes a box it
@@ -66,7 +70,8 @@ def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
                          free: np.ndarray) -> np.ndarray:
     """The route ``w`` (K, 3) with its ``free`` waypoints moved along their edges
     ``a -> b`` (axis-parallel) to the shortest route of the fixed edge sequence (module
-    docstring); the ends and the other waypoints stay."""
+    docstring); the ends and the other waypoints stay. A few sweeps, then projected
+    Newton steps on the whole chain, then sweeps until no bend moves."""
     w = np.array(w, dtype=float)
     idx = np.nonzero(free)[0]
     if not idx.size:
@@ -77,30 +82,104 @@ def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
     idx, d, length = idx[usable], d[usable], length[usable]
     if not idx.size:
         return w
-    u = d / length[:, None]
-    a0 = a[idx]
-    scale = max(polyline_length(w), 1e-300)
-    groups = [g for g in (np.arange(0, idx.size, 2), np.arange(1, idx.size, 2)) if g.size]
-    for _ in range(MAX_SWEEPS):
-        moved = 0.0
-        for g in groups:
-            k = idx[g]
-            prev, nxt = w[k - 1], w[k + 1]
-            sp = np.einsum("ij,ij->i", prev - a0[g], u[g])        # along the line
-            sq = np.einsum("ij,ij->i", nxt - a0[g], u[g])
-            rp = np.linalg.norm(prev - a0[g] - sp[:, None] * u[g], axis=1)   # from it
-            rq = np.linalg.norm(nxt - a0[g] - sq[:, None] * u[g], axis=1)
-            both = rp + rq
-            cur = np.einsum("ij,ij->i", w[k] - a0[g], u[g])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = np.where(both > 0, sp + (sq - sp) * rp / both, cur)
-            s = np.clip(s, 0.0, length[g])
-            new = a0[g] + s[:, None] * u[g]
-            moved = max(moved, float(np.max(np.abs(s - cur))))
-            w[k] = new
-        if moved <= STEP_TOL * scale:
+    chain = _Chain(w, idx, a[idx], d / length[:, None], length)
+    tol = STEP_TOL * max(polyline_length(w), 1e-300)
+    chain.sweeps(2, tol)
+    for _ in range(NEWTON_STEPS):
+        if chain.newton() <= tol:
             break
-    return w
+    chain.sweeps(MAX_SWEEPS, tol)
+    return chain.w
+
+
+#: Newton steps at most (each converges quadratically near the minimum), and the step,
+#: relative to the route's length, taken without testing that it shortens the route.
+NEWTON_STEPS = 30
+NEWTON_SMALL = 1e-6
+
+
+class _Chain:
+    """The bends ``w[idx]`` on the lines ``a0 + s u``, ``s`` in ``[0, length]``."""
+
+    def __init__(self, w: np.ndarray, idx: np.ndarray, a0: np.ndarray, u: np.ndarray,
+                 length: np.ndarray) -> None:
+        self.w, self.idx, self.a0, self.u, self.length = w, idx, a0, u, length
+        self.groups = [g for g in (np.arange(0, idx.size, 2), np.arange(1, idx.size, 2))
+                       if g.size]
+
+    def sweeps(self, n: int, tol: float) -> None:
+        """Closed-form moves of the odd, then the even bends (module docstring)."""
+        w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
+        for _ in range(n):
+            moved = 0.0
+            for g in self.groups:
+                k = idx[g]
+                prev, nxt = w[k - 1], w[k + 1]
+                sp = np.einsum("ij,ij->i", prev - a0[g], u[g])        # along the line
+                sq = np.einsum("ij,ij->i", nxt - a0[g], u[g])
+                rp = np.linalg.norm(prev - a0[g] - sp[:, None] * u[g], axis=1)   # from it
+                rq = np.linalg.norm(nxt - a0[g] - sq[:, None] * u[g], axis=1)
+                both = rp + rq
+                cur = np.einsum("ij,ij->i", w[k] - a0[g], u[g])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    s = np.where(both > 0, sp + (sq - sp) * rp / both, cur)
+                s = np.clip(s, 0.0, length[g])
+                moved = max(moved, float(np.max(np.abs(s - cur))))
+                w[k] = a0[g] + s[:, None] * u[g]
+            if moved <= tol:
+                return
+
+    def newton(self) -> float:
+        """One projected Newton step on all bends (the length's gradient and its
+        tridiagonal Hessian in the positions ``s``), halved until the route is shorter;
+        returns how far the bends moved (0 when no step shortens it)."""
+        w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
+        leg = np.diff(w, axis=0)                                   # (K-1, 3)
+        ell = np.maximum(np.linalg.norm(leg, axis=1), 1e-300)
+        n = leg / ell[:, None]
+        s = np.einsum("ij,ij->i", w[idx] - a0, u)
+        grad = np.einsum("ij,ij->i", u, n[idx - 1] - n[idx])
+        # P_j = (I - n n^T) / l_j: u^T P u' = (u.u' - (u.n)(u'.n)) / l
+        un_in, un_out = np.einsum("ij,ij->i", u, n[idx - 1]), np.einsum("ij,ij->i", u, n[idx])
+        diag = (1.0 - un_in ** 2) / ell[idx - 1] + (1.0 - un_out ** 2) / ell[idx]
+        m = idx.size
+        hess = np.diag(diag)
+        nb = np.nonzero(idx[1:] == idx[:-1] + 1)[0]                 # bends joined by a leg
+        if nb.size:
+            j = idx[nb]                                            # the leg between them
+            uu = np.einsum("ij,ij->i", u[nb], u[nb + 1])
+            off = -(uu - np.einsum("ij,ij->i", u[nb], n[j])
+                    * np.einsum("ij,ij->i", u[nb + 1], n[j])) / ell[j]
+            hess[nb, nb + 1] = hess[nb + 1, nb] = off
+        # variables held at a bound that the gradient pushes against stay
+        held = ((s <= 0) & (grad > 0)) | ((s >= length) & (grad < 0))
+        act = np.nonzero(~held)[0]
+        if not act.size:
+            return 0.0
+        h = hess[np.ix_(act, act)]
+        h = h + np.eye(act.size) * (1e-12 * max(float(np.trace(h)) / act.size, 1e-300))
+        try:
+            step = np.linalg.solve(h, -grad[act])
+        except np.linalg.LinAlgError:
+            return 0.0
+        if not np.all(np.isfinite(step)):
+            return 0.0
+        before = polyline_length(w)
+        full = np.zeros(m)
+        full[act] = step
+        # a step too small to change the length measurably is taken (the quadratic
+        # regime: it is the exact minimum to rounding)
+        small = float(np.max(np.abs(step))) <= NEWTON_SMALL * before
+        for _ in range(30):
+            trial = np.clip(s + full, 0.0, length)
+            cand = w.copy()
+            cand[idx] = a0 + trial[:, None] * u
+            if small or polyline_length(cand) < before:
+                moved = float(np.max(np.abs(trial - s)))
+                self.w[:] = cand
+                return moved
+            full *= 0.5
+        return 0.0
 
 
 def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
