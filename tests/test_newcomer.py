@@ -58,7 +58,8 @@ CASES = [
     (["plan", "truck-3d", "--edge-spacing", "-1"], "invalid_field", False),
     (["plan", "start-in-block"], "start_in_obstacle", False),
     (["plan", "narrow-passage", "--goal", "100", "100"], "out_of_bounds", False),
-    (["plan", "narrow-passage", "--radius", "1e300"], "no_path", False),
+    (["plan", "narrow-passage", "--radius", "1e300"], "invalid_field", False),  # beyond 1e12
+    (["plan", "narrow-passage", "--radius", "1e6"], "no_path", False),
     (["plan", "narrow-passage", "--turn", "ellipse", "--axis-limits", "1", "2"],
      "invalid_config", True),
     (["plan", "narrow-passage", "--turn", "ellipse", "--radius", "2"], "invalid_config", False),
