@@ -14,10 +14,11 @@ place on its edge is closed-form (unfold the two legs into one plane round the e
 the point that divides the neighbours' positions along the line in the ratio of their
 distances from it), clamped to the edge; the odd bends are independent given the even
 ones, so each sweep moves all odd bends, then all even bends, in one vectorized step.
-Sweeps alone converge only linearly on a strongly coupled chain, so after two of them
-projected Newton steps move the whole chain (the Hessian in the positions along the edges
-is tridiagonal; bends held at an edge's end by the gradient stay; a step is halved until
-the route is shorter), and sweeps finish (and stand in where Newton cannot step).
+Sweeps alone converge only linearly on a strongly coupled chain, so projected Newton
+steps move the whole chain first (the Hessian in the positions along the edges is
+tridiagonal; bends held at an edge's end by the gradient stay; a step is halved until the
+route is shorter); the sweeps stand in where Newton cannot step (a leg of zero length,
+where the length is not smooth).
 
 The slid route is then tested with the exact segment test
 (:func:`~shovel.planning.coarse.visibility.segments_clear`): a leg that grazes a box it
@@ -37,7 +38,7 @@ from shovel.planning.coarse.planner import polyline_length
 
 #: Sweeps at most, and the stop: no bend moved more than this fraction of the route length.
 MAX_SWEEPS = 400
-STEP_TOL = 1e-10
+STEP_TOL = 1e-8
 
 
 def bend_edges(points: np.ndarray, field: Field) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,10 +85,13 @@ def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
         return w
     chain = _Chain(w, idx, a[idx], d / length[:, None], length)
     tol = STEP_TOL * max(polyline_length(w), 1e-300)
-    chain.sweeps(2, tol)
+    chain.sweeps(1, tol)                   # near the minimum at once (closed form)
     for _ in range(NEWTON_STEPS):
-        if chain.newton() <= tol:
-            break
+        moved = chain.newton()
+        if 0 <= moved <= tol:
+            return chain.w                 # converged (quadratically)
+        if moved < 0:
+            break                          # no Newton step shortens the route
     chain.sweeps(MAX_SWEEPS, tol)
     return chain.w
 
@@ -132,7 +136,7 @@ class _Chain:
     def newton(self) -> float:
         """One projected Newton step on all bends (the length's gradient and its
         tridiagonal Hessian in the positions ``s``), halved until the route is shorter;
-        returns how far the bends moved (0 when no step shortens it)."""
+        returns how far the bends moved (-1 when no step shortens it)."""
         w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
         leg = np.diff(w, axis=0)                                   # (K-1, 3)
         ell = np.maximum(np.linalg.norm(leg, axis=1), 1e-300)
@@ -155,16 +159,16 @@ class _Chain:
         held = ((s <= 0) & (grad > 0)) | ((s >= length) & (grad < 0))
         act = np.nonzero(~held)[0]
         if not act.size:
-            return 0.0
+            return 0.0                     # every bend held by its bound: a minimum
         h = hess[np.ix_(act, act)]
         h = h + np.eye(act.size) * (1e-12 * max(float(np.trace(h)) / act.size, 1e-300))
         try:
             step = np.linalg.solve(h, -grad[act])
         except np.linalg.LinAlgError:
-            return 0.0
+            return -1.0
         if not np.all(np.isfinite(step)):
-            return 0.0
-        before = polyline_length(w)
+            return -1.0
+        before = float(ell.sum())
         full = np.zeros(m)
         full[act] = step
         # a step too small to change the length measurably is taken (the quadratic
@@ -174,12 +178,18 @@ class _Chain:
             trial = np.clip(s + full, 0.0, length)
             cand = w.copy()
             cand[idx] = a0 + trial[:, None] * u
-            if small or polyline_length(cand) < before:
+            if small or _length(cand) < before:
                 moved = float(np.max(np.abs(trial - s)))
                 self.w[:] = cand
                 return moved
             full *= 0.5
-        return 0.0
+        return -1.0
+
+
+def _length(w: np.ndarray) -> float:
+    """The polyline's length (plain: the loop's comparisons need no rescaling)."""
+    d = w[1:] - w[:-1]
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d)).sum())
 
 
 def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
