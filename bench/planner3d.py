@@ -10,7 +10,8 @@ opposite corners. Per size, in the same run:
 * ``plan()`` with the default edge points (every edge in 4 pieces), pruned graph only,
   the route's bends slid along their edges (``planning/coarse/slide3d.py``), beside the
   same plan without the slide (``slide=False``, the graph's own route): the two are called
-  in turn, so that the load of a shared machine falls on both alike;
+  in turn (after a warm-up call of each, each first in every other round), so that the
+  load of a shared machine falls on both alike;
 * the peer: the corners-only graph (``edge_spacing=inf``, the 2D planner's node set):
   what the edge points cost, and how much shorter they make the route;
 * the route length against a fine reference (``edge_spacing`` = the longest edge / 16,
@@ -87,13 +88,14 @@ def run_size(n: int, runs: int, timed) -> dict:  # noqa: ANN001 - bench/planner.
 
 
 def alternating(fa, fb, runs: int, timed) -> tuple:  # noqa: ANN001
-    """``timed`` of ``fa`` and of ``fb``, called in turn ``runs`` times each."""
+    """``timed`` of ``fa`` and of ``fb``, called in turn ``runs`` times each (after one
+    untimed call of each, and each first in every other round)."""
     import statistics
 
     out = {"a": [], "b": []}
-    results = {}
-    for _ in range(runs):
-        for key, fn in (("a", fa), ("b", fb)):
+    results = {"a": fa(), "b": fb()}          # warm-up: the first call pays for both
+    for k in range(runs):
+        for key, fn in (("a", fa), ("b", fb))[::1 if k % 2 == 0 else -1]:
             t, results[key] = timed(fn, 1)
             out[key].append(t)
 
