@@ -12,8 +12,9 @@ from shovel.daemon.cli.progress import Progress, saying
 
 
 def test_a_slow_3d_plan_prints_its_phases_and_fractions_off_a_terminal(capsys, monkeypatch):
-    # truck-3d at spacing 2 takes about a second: longer than the threshold set here
-    monkeypatch.setattr(plan_cli, "PROGRESS_AFTER", 0.2)
+    # truck-3d at spacing 2 (about a second) with the threshold at 0, so that the test does
+    # not depend on the machine's speed (the threshold itself: the last test)
+    monkeypatch.setattr(plan_cli, "PROGRESS_AFTER", 0.0)
     assert main(["plan", "truck-3d", "--edge-spacing", "2", "--json"]) == 0
     out, err = capsys.readouterr()
     assert json.loads(out)["ok"] is True                  # stdout stays the JSON alone
@@ -21,7 +22,8 @@ def test_a_slow_3d_plan_prints_its_phases_and_fractions_off_a_terminal(capsys, m
     assert lines[0] == "shovel plan: planning truck-3d (9 obstacles) ..."
     graph = [float(m.group(1)) for m in
              (re.match(r"shovel plan: visibility graph: (\d+) % \(", x) for x in lines) if m]
-    assert graph and graph == sorted(graph) and graph[-1] == 100    # a line per tenth
+    assert graph[0] == 0 and graph[-1] == 100 and graph == sorted(graph)
+    assert len(graph) >= 5                                          # a line per tenth
     assert len(graph) == len(set(int(g // 10) for g in graph))
     assert "shovel plan: search: 100 %" in err
     assert "\r" not in err                                          # no bar in a log
