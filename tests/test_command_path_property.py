@@ -147,6 +147,8 @@ def test_the_log_shows_the_property_held(rig):
         if mode_at.get(k - 1) != "fault":                # not in fault before it
             assert any(abs(n - k) <= 1 for n in stalled), (k, sorted(stalled))
         for cmd in after[:5]:
+            if cmd is not after[0] and mode_at.get(cmd["cycle"]) not in ("fault", "stopped"):
+                break  # a reset after the stall: from here the commands are the operator's
             assert not any(cmd["inputs"].values()) or not cmd["written"], cmd
 
     # the run met what the property is about (the explicit examples make sure of it)
