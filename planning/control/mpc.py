@@ -258,7 +258,7 @@ class PlaneMPC:
     def _l1_cost(self) -> None:
         """The report's ``min W . |R - Y(U)|`` (§7.1) as a linear program: ``|.|`` by
         slacks ``-t <= e <= t`` for the tracking error, the input and its rate."""
-        s, G, d, Nc = self.settings, self.G, self.d, self.Nc
+        G, d, Nc = self.G, self.d, self.Nc
         Kw = self.tracked.size
         r = self.r_abs
         for a in range(d):
@@ -274,6 +274,12 @@ class PlaneMPC:
                     G[r:r + Nc, a * Nc:(a + 1) * Nc] = sign * blk
                     G[r:r + Nc, base + a * Nc: base + (a + 1) * Nc] = -np.eye(Nc)
                     r += Nc
+        self._l1_weights()
+
+    def _l1_weights(self) -> None:
+        """The LP's cost vector, the same in both forms: the weighted tracking slacks, the
+        input and rate slacks, the corridor slacks."""
+        s, d = self.settings, self.d
         ws = np.repeat(self.w[None, :], d, axis=0)                        # (d, Np)
         c0 = self.c0
         c0[self.iT:self.iT + self.nT] = ws[:, self.tracked].ravel()
@@ -642,13 +648,7 @@ class SparsePlaneMPC(PlaneMPC):
                     r += Nc
 
     def _l1_cost(self) -> None:
-        s, d = self.settings, self.d
-        ws = np.repeat(self.w[None, :], d, axis=0)
-        c0 = self.c0
-        c0[self.iT:self.iT + self.nT] = ws[:, self.tracked].ravel()
-        c0[self.iE:self.iE + self.nE] = s.input_weight * np.tile(self.mult, d)
-        c0[self.iG:self.iG + self.nG] = s.rate_weight
-        c0[self.iS:self.iS + self.nS] = s.slack_weight
+        self._l1_weights()   # (the |.| rows are among the constraint rows here)
 
     def _l2_cost(self) -> None:
         s, P, Nc, nS = self.settings, self.P, self.Nc, self.nS
