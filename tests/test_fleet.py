@@ -12,7 +12,6 @@ from __future__ import annotations
 import configparser
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +23,7 @@ import pytest
 from fleet_harness import WatchAll, field_file, shovel, start_all
 from rig_watch import MID_TRAVEL, Recorder
 from test_daemon_e2e import Datagrams
+from test_who_may import verify_unit
 
 from shovel.daemon.spawn import DaemonProcess, RouterProcess, free_endpoint
 
@@ -224,17 +224,7 @@ def test_the_router_unit_runs_with_logins_and_the_acl():
         "shovel router --zenoh-config /etc/shovel/router.json5")
     assert unit["Unit"]["AssertPathExists"] == "/etc/shovel/router.json5"
     assert unit["Service"]["Type"] == "notify"
-    if shutil.which("systemd-analyze") is None:
-        pytest.skip("no systemd-analyze to verify the unit with")
-    local = Path("/tmp") / f"shovel-router-test-{time.monotonic_ns()}.service"
-    local.write_text(ROUTER_UNIT.read_text().replace("/opt/shovel/.venv/bin/shovel",
-                                                     shutil.which("true") or "/bin/true"))
-    try:
-        out = subprocess.run(["systemd-analyze", "verify", str(local)], capture_output=True,
-                             text=True, timeout=60)
-    finally:
-        local.unlink()
-    assert out.returncode == 0 and not out.stderr.strip(), out.stderr
+    verify_unit(ROUTER_UNIT)
 
 
 def test_the_name_check_waits_for_a_stale_token_to_go():

@@ -104,10 +104,16 @@ def test_the_systemd_unit_runs_with_logins_and_the_acl():
         text = (CONFIG_DIR / "zenoh" / f"{name}.json5").read_text()
         assert 'default_permission: "deny"' in text and 'protocols: ["tls"]' in text
     assert "dictionary_file" in (CONFIG_DIR / "zenoh" / "rig-tls.json5").read_text()
+    verify_unit(UNIT)
+
+
+def verify_unit(unit: Path) -> None:
+    """``systemd-analyze verify`` of a shipped unit, its ExecStart's program made ``true``
+    (skipped where systemd-analyze is missing)."""
     if shutil.which("systemd-analyze") is None:
         pytest.skip("no systemd-analyze to verify the unit with")
-    local = Path("/tmp") / f"shovel-test-{time.monotonic_ns()}.service"
-    local.write_text(UNIT.read_text().replace("/opt/shovel/.venv/bin/shovel",
+    local = Path("/tmp") / f"{unit.stem}-test-{time.monotonic_ns()}.service"
+    local.write_text(unit.read_text().replace("/opt/shovel/.venv/bin/shovel",
                                               shutil.which("true") or "/bin/true"))
     try:
         out = subprocess.run(["systemd-analyze", "verify", str(local)], capture_output=True,
