@@ -405,6 +405,16 @@ class PlaneMPC:
             self._gp = np.array(gp)
             self.h_u[self._gp[0]:] = 0.0
 
+    def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
+        """The LP's ``|u + d|`` and ``|du|`` rows this step (the same in both forms): the
+        disturbance estimate ``dist`` and the last input ``u_prev`` shift them."""
+        Nc, h_u = self.Nc, self.h_u
+        dr = np.repeat(dist, Nc)
+        h_u[self._ep] = -dr
+        h_u[self._ep + Nc] = dr
+        h_u[self._gp] = u_prev
+        h_u[self._gp + Nc] = -u_prev
+
     def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
         if not hasattr(self, "_first"):
             self._per_step_data()
@@ -435,11 +445,7 @@ class PlaneMPC:
             tp = self._tp
             h_u[tp] = -et
             h_u[tp + Kw] = et
-            dr = np.repeat(dist, Nc)
-            h_u[self._ep] = -dr
-            h_u[self._ep + Nc] = dr
-            h_u[self._gp] = u_prev
-            h_u[self._gp + Nc] = -u_prev
+            self._l1_input_bounds(dist, u_prev)
         else:
             th = self._theta
             th[:d * Np] = err.T.ravel()
@@ -764,11 +770,7 @@ class SparsePlaneMPC(PlaneMPC):
             ra = (refs[self.tracked] / self.sigma).T.ravel()
             h_u[self._tp] = ra
             h_u[self._tp + Kw] = -ra
-            dr = np.repeat(dist, Nc)
-            h_u[self._ep] = -dr
-            h_u[self._ep + Nc] = dr
-            h_u[self._gp] = u_prev
-            h_u[self._gp + Nc] = -u_prev
+            self._l1_input_bounds(dist, u_prev)
         else:
             for a in range(d):
                 c[a * Nc:(a + 1) * Nc] = 2.0 * s.input_weight * self.mult * dist[a]
