@@ -590,7 +590,11 @@ def test_the_daemon_homes_the_arm_and_the_default_goal_arrives(tmp_path):
     One more change than the port, for this shared test machine: the pty's bytes pass
     through kernel workers that other processes' real-time threads can hold off for a
     quarter of a second, so the reply timeout is 0.3 s and a reading may be 0.4 s old (a
-    real adapter's board answers within milliseconds; the shipped 0.05 s and 0.1 s)."""
+    real adapter's board answers within milliseconds; the shipped 0.05 s and 0.1 s), and the
+    step is 0.1 s: the board's turnaround is measured at open, and on a loaded machine the
+    pty's adds up to 3 ms to the simulated board's 2 ms, past what the shipped 0.08 s
+    sustains for three axes (the daemon then refuses to start, `link_too_slow`, as it
+    should; `test_the_step_the_line_cannot_carry_is_refused` covers that)."""
     import json
     import subprocess
     import sys
@@ -609,9 +613,12 @@ def test_the_daemon_homes_the_arm_and_the_default_goal_arrives(tmp_path):
         serial_timeout = [line for line in text.splitlines()
                           if line.startswith("timeout_s = 0.05") and "retried" in line]
         assert len(serial_timeout) == 1
-        rig.write_text(text.replace(serial_timeout[0], "timeout_s = 0.3"))
+        step = [line for line in text.splitlines() if line.startswith("step = 0.08")]
+        assert len(step) == 1
+        rig.write_text(text.replace(serial_timeout[0], "timeout_s = 0.3")
+                       .replace(step[0], "step = 0.1"))
         with DaemonProcess(tmp_path / "logs", config=rig, driver="serial") as d:
-            assert "runs the loop at 0.08 s" in d.stderr() and "not homed" in d.stderr()
+            assert "runs the loop at 0.1 s" in d.stderr() and "not homed" in d.stderr()
             cli = [sys.executable, "-m", "shovel.daemon"]
             with d.client() as c:
                 states, faults = [], []
