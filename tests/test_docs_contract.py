@@ -32,10 +32,13 @@ def _repo_text_files() -> list[Path]:
     return out
 
 
+DESIGN_NOTE = "DESIGN" + ".md"   # spelt apart: this file names it without citing it
+
+
 def test_nothing_cites_the_design_note_outside_the_repository():
     offenders = [f"{p.relative_to(ROOT)}:{i + 1}" for p in _repo_text_files()
                  for i, line in enumerate(p.read_text(errors="replace").splitlines())
-                 if "DESIGN.md" in line and p.name != "test_docs_contract.py"]
+                 if DESIGN_NOTE in line]
     assert offenders == []
 
 
