@@ -143,6 +143,35 @@ def test_matrices_built_once_vectors_updated(cfg, models):
     assert not ctl.mpc.set_corridor(ctl.corridors.normals[[0] * 5], ctl.mpc._corr_key)
 
 
+def test_stacked_estimate_is_every_filters_own_update(cfg, models):
+    """The controller's one-product filter step (every axis at once, the filters' states
+    views of one vector) is each axis's Kalman update (:meth:`KalmanFilter.update`) on
+    the same reading and input, on time and late, and stays bound after a reset."""
+    from dataclasses import replace
+
+    ctl = _controller(cfg, models)
+    ctl.reset(_counts(ctl, [0.0, -50.0]))
+    ctl.set_route([[0.0, -50.0], [5.0, -40.0]])
+    rng = np.random.default_rng(4)
+    for k in range(40):
+        if k == 20:
+            ctl.reset(_counts(ctl, [0.5, -48.0]))
+        before = {a: replace(ctl.filters[a], z=ctl.filters[a].z.copy()) for a in ctl.axes}
+        u_before = ctl.u_prev
+        counts = _counts(ctl, ctl.position() + rng.normal(0, [0.02, 0.3]))
+        counts["elbow"] = float(rng.integers(-3, 3))
+        if k % 7 == 3:                          # a late step goes the per-axis way
+            ctl.step(counts, ctl.dt * 1.5)
+            continue
+        ctl.step(counts)
+        for a in ctl.axes:
+            want = before[a].update(ctl.to_units[a](counts[a]), u_before[a])
+            np.testing.assert_allclose(ctl.filters[a].z, want, rtol=1e-12, atol=1e-9)
+            assert np.shares_memory(ctl.filters[a].z, ctl._Z)
+    want = np.array([ctl.filters[a].output() for a in ctl.plane])
+    np.testing.assert_allclose(ctl.position(), want, rtol=1e-12)
+
+
 def test_solver_failure_brakes_never_raises(cfg, models):
     """An exhausted iteration budget: shifted last sequence, then a ramp to zero."""
     ctl = _controller(cfg, models)

@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import math
+import operator
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -255,8 +256,11 @@ class PlaneController:
                                                   s.kalman_disturbance_std)
         self.hold_gain = {a: _lq_gain(self._disc[a], 1.0 / self.upc[a] ** 2, 30.0)
                           for a in self.held}
-        # the rest state is linear in the output: the held axes' targets per unit
-        self._rest_unit = {a: rest_state(self._disc[a], 1.0) for a in self.held}
+        # the held axes' input -K (x - x_rest(setpoint)) - d as one product on the
+        # augmented state: -[K, 1] z + (K x_rest(1)) setpoint (the rest state is linear)
+        self._hold_z = [np.append(self.hold_gain[a][0], 1.0) for a in self.held]
+        self._hold_set = [float(self.hold_gain[a][0] @ rest_state(self._disc[a], 1.0))
+                          for a in self.held]
         self._dt_cache: dict[tuple[str, int], tuple[np.ndarray, np.ndarray]] = {}
         # late steps: the ZOH block at a fine step, raised to a power (_filter_matrices)
         self._fine = {a: self._fine_block(a) for a in self.axes}
@@ -280,6 +284,9 @@ class PlaneController:
         self.backoff = np.array([0.5 * abs(self.gain[a]) * self.u_lim * self.dt
                                  + s.backoff_counts * self.upc[a] for a in P])
         self.tolerance = np.array([s.arrive_tolerance_counts * self.upc[a] for a in P])
+        self._tolerance = self.tolerance.tolist()
+        # within this many steps of a corner the leg may advance (_advance)
+        self._near = 1.0 + float(_steps(2.0 * self.backoff, self.step_distance))
         self._slack_tol = 1e-6 * float(np.max(self.step_distance))
         em = s.endstop_margin_counts
         lo = np.array([self.to_units[a](cfg.axes[a].counts_min + em) for a in P])
@@ -305,12 +312,13 @@ class PlaneController:
         self.waypoints: np.ndarray | None = None
         self.corridors: Corridors | None = None
         self._corr_gen = getattr(self, "_corr_gen", 0) + 1
+        self._legs_key: tuple | None = None
         self.leg = 0
         self.mode = "hold"
         self.hold_point: np.ndarray | None = None
         self.setpoint: dict[str, float] = {}
         self._initialized = False
-        self.u_prev = {a: 0.0 for a in self.axes}
+        self._u[:] = 0.0
         self._good: np.ndarray | None = None
         self._since_good = 0
 
@@ -350,7 +358,7 @@ class PlaneController:
         """Re-initialise every filter at rest at this reading; inputs and history cleared."""
         for a in self.axes:
             self.filters[a].reset(self.to_units[a](float(counts[a])))
-            self.u_prev[a] = 0.0
+        self._u[:] = 0.0
         self.setpoint = {a: self.to_units[a](float(counts[a])) for a in self.held}
         self._good, self._since_good = None, 0
         self._initialized = True
@@ -359,7 +367,7 @@ class PlaneController:
 
     def position(self) -> np.ndarray:
         """The estimated position in the plane (field units)."""
-        return np.array([self.filters[a].output() for a in self.plane])
+        return self._Cp @ self._Z[:self.nz_plane]
 
     def set_plan(self, plan: Any) -> None:
         """Follow this coarse route: ``plan.waypoints`` (plane units) around the obstacles
@@ -437,46 +445,69 @@ class PlaneController:
         return self._dt_cache[key]
 
     def _filter_block(self) -> None:
-        """Every axis's filter step as one affine map (the on-time step's whole update):
-        ``z+ = (I - L C)(Az z + Bz u) + L y`` stacked block-diagonally over the axes."""
+        """Every axis's filter state in one vector ``Z`` (plane axes first, the filters'
+        ``z`` are views of it) and the on-time step's whole update as one affine map on
+        ``w = [Z | u | counts | 1]``: ``z+ = (I - L C)(Az z + Bz u) + L y`` per axis with
+        ``y = (counts - zero) * units_per_count``, stacked block-diagonally."""
+        order = self.plane + self.held
         blocks = []
-        for a in self.axes:
+        for a in order:
             f = self.filters[a]
             K = np.eye(f.Az.shape[0]) - f.L @ f.Cz
             blocks.append((K @ f.Az, K @ f.Bz[:, 0], f.L[:, 0]))
-        n = sum(b[0].shape[0] for b in blocks)
-        M, N, L = np.zeros((n, n)), np.zeros((n, len(blocks))), np.zeros((n, len(blocks)))
-        self._zslices, r = [], 0
-        for i, (Ma, Na, La) in enumerate(blocks):
+        n, k_ax = sum(b[0].shape[0] for b in blocks), len(order)
+        W = np.zeros((n, n + 2 * k_ax + 1))
+        self._Z = np.zeros(n)
+        self._zsl: dict[str, slice] = {}
+        r = 0
+        for i, (a, (Ma, Na, La)) in enumerate(zip(order, blocks, strict=True)):
             k = Ma.shape[0]
-            M[r:r + k, r:r + k], N[r:r + k, i], L[r:r + k, i] = Ma, Na, La
-            self._zslices.append(slice(r, r + k))
+            ax = self.cfg.axes[a]
+            W[r:r + k, r:r + k] = Ma
+            W[r:r + k, n + i] = Na
+            W[r:r + k, n + k_ax + i] = La * ax.units_per_count
+            W[r:r + k, -1] = -La * ax.units_per_count * ax.zero_counts
+            self._zsl[a] = slice(r, r + k)
+            self._Z[r:r + k] = self.filters[a].z
+            self.filters[a].z = self._Z[r:r + k]
             r += k
-        self._fblock = (M, N, L)
-        ax = [self.cfg.axes[a] for a in self.axes]
-        self._zero = np.array([c.zero_counts for c in ax], dtype=float)
-        self._upc_v = np.array([c.units_per_count for c in ax], dtype=float)
+        self._order = order
+        self._counts_of = operator.itemgetter(*order)
+        self._fblock = W
+        self._w = np.zeros(n + 2 * k_ax + 1)
+        self._w[-1] = 1.0
+        self._u = self._w[n:n + k_ax]          # the inputs applied over the last step
+        self.nz_plane = self._zsl[self.plane[-1]].stop
+        C = np.zeros((len(self.plane), self.nz_plane))        # the plane position
+        for i, a in enumerate(self.plane):
+            C[i, self._zsl[a]] = self.filters[a].Cz[0]
+        self._Cp = C
+        self._z_held = [self._Z[self._zsl[a]] for a in self.held]     # views
+
+    @property
+    def u_prev(self) -> dict[str, float]:
+        """The inputs applied over the last step, per axis."""
+        return {a: float(v) for a, v in zip(self._order, self._u, strict=True)}
+
+    @u_prev.setter
+    def u_prev(self, inputs: Mapping[str, float]) -> None:
+        self._u[:] = [float(inputs[a]) for a in self._order]
 
     def _estimate(self, counts: Mapping[str, float], dt: float) -> None:
         late = abs(dt - self.dt) > 0.01 * self.dt
         if not late:
-            M, N, L = self._fblock
-            y = (np.array([counts[a] for a in self.axes], dtype=float) - self._zero) \
-                * self._upc_v
-            u = np.array([self.u_prev[a] for a in self.axes])
-            z = M @ np.concatenate([self.filters[a].z for a in self.axes]) + N @ u + L @ y
-            for a, sl in zip(self.axes, self._zslices, strict=True):
-                self.filters[a].z = z[sl]
+            w, n, k = self._w, self._Z.size, len(self._order)
+            w[:n] = self._Z
+            w[n + k:n + 2 * k] = self._counts_of(counts) if k > 1 else [counts[self._order[0]]]
+            np.matmul(self._fblock, w, out=self._Z)
             return
-        for a in self.axes:
+        for a, u in zip(self._order, self._u, strict=True):
+            # predict over the step that really elapsed, correct with the gain
             f = self.filters[a]
             y = self.to_units[a](float(counts[a]))
-            if late:  # predict over the step that really elapsed, correct with the gain
-                Az, Bz = self._filter_matrices(a, dt)
-                zp = Az @ f.z + Bz[:, 0] * self.u_prev[a]
-                f.z = zp + f.L[:, 0] * (y - float(f.Cz[0] @ zp))
-            else:
-                f.update(y, self.u_prev[a])
+            Az, Bz = self._filter_matrices(a, dt)
+            zp = Az @ f.z + Bz[:, 0] * float(u)
+            f.z[:] = zp + f.L[:, 0] * (y - float(f.Cz[0] @ zp))
 
     def _advance(self, p: np.ndarray) -> None:
         """Drop the next corner once the position is in the next leg's corridor and near
@@ -488,11 +519,11 @@ class PlaneController:
         off it while the next corner pulls the last reference away; docs/field3d.md)."""
         assert self.waypoints is not None and self.corridors is not None
         last = self.waypoints.shape[0] - 2
-        near = 1.0 + float(_steps(2.0 * self.backoff, self.step_distance))
+        near = self._near
         horizon = self.settings.horizon
         while self.leg < last:
             c = self.waypoints[self.leg + 1]
-            steps = float(np.max(np.abs(c - p) / self.step_distance))
+            steps = float(_steps(c - p, self.step_distance))
             best_leg, best, stall = getattr(self, "_progress", (-1, np.inf, 0))
             stall = 0 if best_leg != self.leg or steps < best else stall + 1
             self._progress = (self.leg, min(steps, best) if best_leg == self.leg else steps,
@@ -515,17 +546,15 @@ class PlaneController:
         if self.mode == "follow" and self.waypoints is not None:
             self._advance(p)
             k = self.leg + 1
-            along = self._along[k:] - self._along[k]
-            refs, corners = plan_horizon(self.waypoints[k:], along, p, self.step_distance,
-                                         Np, self.method)
-            legs = self.leg + corners
-            corr = self.corridors
+            refs, corners = plan_horizon(self.waypoints[k:], self._along[k:], p,
+                                         self.step_distance, Np, self.method)
+            legs, corr = corners, self.corridors
         else:
             if self.hold_point is None:
                 self.hold_point = p.copy()
             refs = np.repeat(self.hold_point[None, :], Np, axis=0)
             if self.corridors is not None:
-                legs = np.full(Np, self.leg)
+                legs = np.zeros(Np, dtype=int)
                 corr = self.corridors
             else:
                 corr = route_corridors(self.hold_point[None, :], np.zeros((0, len(p))),
@@ -534,10 +563,12 @@ class PlaneController:
                 self.corridors = corr
                 self._corr_gen += 1
                 legs = np.zeros(Np, dtype=int)
-        # which corridors (a count, never an id() a new object may reuse) and legs
-        key = (self._corr_gen, legs.tobytes())
-        if key != getattr(self, "_legs_key", None):   # the legs in force changed
+        # which corridors (a count, never an id() a new object may reuse) and legs (the
+        # leg and the corner each step heads to, counted from it)
+        key = (self._corr_gen, self.leg, legs.tobytes())
+        if key != self._legs_key:   # the legs in force changed
             self._legs_key = key
+            legs = self.leg + legs
             self._legs_rows = corr.normals[legs], corr.offsets[legs]
         return refs, self._legs_rows[0], self._legs_rows[1], key
 
@@ -549,7 +580,7 @@ class PlaneController:
             u = self._good[self._since_good].copy()
         else:
             u = np.zeros(len(P))
-        prev = np.array([self.u_prev[a] for a in P])
+        prev = self._u[:len(P)].copy()
         rate = np.array([self.rate_max[a] for a in P])
         return prev + np.clip(u - prev, -rate, rate)
 
@@ -566,11 +597,9 @@ class PlaneController:
         refs, normals, offsets, key = self._plan_step(p)
         self.mpc.set_corridor(normals, key)
         P = self.plane
-        z = [self.filters[a].z for a in P]
-        u_prev = np.array([self.u_prev[a] for a in P])
         detail = ""
         try:
-            sol = self.mpc.solve(z, u_prev, refs, offsets)
+            sol = self.mpc.solve(self._Z[:self.nz_plane], self._u[:len(P)], refs, offsets)
         except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:  # numerical trouble
             sol = None
             detail = f"solver error: {e}"
@@ -584,15 +613,16 @@ class PlaneController:
             u = sol.u
             self._good, self._since_good = sol.sequence, 0
             status = "hold" if self.mode == "hold" else "solved"
-        inputs = {a: float(u[i]) for i, a in enumerate(P)}
-        for a in self.held:
-            f = self.filters[a]
-            target = self._rest_unit[a] * self.setpoint.get(a, 0.0)
-            v = float(-(self.hold_gain[a] @ (f.x - target))[0]) - f.disturbance
-            prev, rate = self.u_prev[a], self.rate_max[a]
+        inputs = dict(zip(P, u.tolist(), strict=True))
+        n = len(P)
+        self._u[:n] = u
+        for i, a in enumerate(self.held):
+            v = self._hold_set[i] * self.setpoint.get(a, 0.0) \
+                - float(self._hold_z[i] @ self._z_held[i])
+            prev, rate = float(self._u[n + i]), self.rate_max[a]
             v = prev + min(max(v - prev, -rate), rate)
-            inputs[a] = min(max(v, -self.u_lim), self.u_lim)
-        self.u_prev = dict(inputs)
+            inputs[a] = v = min(max(v, -self.u_lim), self.u_lim)
+            self._u[n + i] = v
         goal = self.waypoints[-1] if self.waypoints is not None and self.mode == "follow" \
             else (self.hold_point if self.hold_point is not None else p)
         t2 = time.perf_counter()
@@ -607,7 +637,8 @@ class PlaneController:
             arrived_distance=math.sqrt(float(off @ off)),
             update_ms=0.0 if sol is None else sol.update_ms, step_ms=1e3 * (t2 - t0),
             slack=slack, iterations=0 if sol is None else sol.iterations, leg=self.leg,
-            arrived=bool((np.abs(off) <= self.tolerance).all()),
+            arrived=all(abs(o) <= t for o, t in zip(off.tolist(), self._tolerance,
+                                                    strict=True)),
             predicted=None if sol is None else sol.predicted,
             disturbance={a: self.filters[a].disturbance for a in self.axes}, detail=detail)
 

@@ -101,16 +101,16 @@ class KalmanFilter:
 
     def reset(self, y: float) -> None:
         """At rest at output ``y``, no disturbance (the integrator state carries ``y``)."""
-        self.z = np.zeros_like(self.z)
+        self.z[-1] = 0.0                # in place: the controller's stacked state views it
         self.z[:-1] = rest_state(self.model, y)
 
     def update(self, y: float, u_prev: float) -> np.ndarray:
         """One step: predict with the input applied over the last step, correct with ``y``.
 
-        Returns the corrected augmented state (also kept in ``self.z``).
+        Returns the corrected augmented state (also kept in ``self.z``, in place).
         """
         zp = self.Az @ self.z + self.Bz[:, 0] * u_prev
-        self.z = zp + self.L[:, 0] * (y - float(self.Cz[0] @ zp))
+        self.z[:] = zp + self.L[:, 0] * (y - float(self.Cz[0] @ zp))
         return self.z
 
 

@@ -131,7 +131,7 @@ def _weights(settings: MPCConfig) -> str | list[float]:
     return w if isinstance(w, str) else list(w)
 
 
-@dataclass
+@dataclass(slots=True)
 class MPCSolution:
     """One solve: the first input per axis, the whole sequence and how it went."""
 
@@ -205,6 +205,7 @@ class PlaneMPC:
         else:
             self._l2_cost()
         self._bounds()
+        self._per_step_data()
         self._setup_piqp()
 
     def _predictions(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
@@ -228,6 +229,7 @@ class PlaneMPC:
         # one per block of consecutive steps (keeps the dense problem small for long Np)
         self.nS = nS = min(Np, SLACK_BLOCKS)
         self.block = (np.arange(Np) * nS) // Np                            # step -> slack
+        self._slacks_used = int(self.block[-1]) + 1
         # l1: tracking slacks only where the weight is not zero (W1: 2 of Np steps)
         self.tracked = np.flatnonzero(self.w > 0)
         nU = d * Nc
@@ -350,45 +352,65 @@ class PlaneMPC:
         Np, R = self.Np, self.R
         rows = np.einsum("jka,ajc->jkac", normals, self.Gam).reshape(Np * R, self.d * self.Nc)
         self.G[self.r_corr:self.r_abs, :self.d * self.Nc] = rows
-        self._normals = normals.copy()
+        self._corridor_free_part(normals)
         self._corr_key = key
         self._G_dirty = True
         return True
 
+    def _corridor_free_part(self, normals: np.ndarray) -> None:
+        """``a_jk . (free response at j)`` as one matrix on ``z`` (``NF``), per corridor."""
+        Fr = self._Fblk.reshape(self.d, self.Np, self.nz_plane)
+        self._NF = np.einsum("jka,ajc->jkc", normals, Fr).reshape(-1, self.nz_plane)
+        self._normals = normals.copy()
+
     def _per_step_data(self) -> None:
-        """Index arrays and blocks that let :meth:`solve` update every vector with a few
+        """Index arrays and matrices that let :meth:`solve` update every vector with a few
         whole-array operations (the step's Python time is what the loop pays besides
-        the solver: ``bench/mpc.py`` prints the ratio)."""
+        the solver: ``bench/mpc.py`` prints the ratio). ``z`` is the plane axes' stacked
+        augmented states, each axis's disturbance last."""
         d, Np, Nc = self.d, self.Np, self.Nc
+        nU = d * Nc
         self._first = np.arange(d) * Nc
         self._rate_lo = np.repeat(-self.rate_max, Nc)
         self._rate_hi = np.repeat(self.rate_max, Nc)
-        self._E = np.zeros((d * Nc, d))                   # u_prev onto each first row
-        self._E[self._first, np.arange(d)] = 1.0
-        s = self.settings
-        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0),
-        # as one product with [err (by axis) | dist | u_prev]
-        H = np.zeros((d * Nc, d * Np + 2 * d))
-        for a in range(d):
-            H[a * Nc:(a + 1) * Nc, a * Np:(a + 1) * Np] = \
-                2.0 * (self.Gam[a] / self.sigma[a]).T * self.w
-            H[a * Nc:(a + 1) * Nc, d * Np + a] = 2.0 * s.input_weight * self.mult
-        H[:, d * Np + d:] = -2.0 * s.rate_weight * self._E
-        self._H = H
-        self._theta = np.empty(d * Np + 2 * d)
-        # the free response of every axis at once: [F_0 z_0, F_1 z_1, ...] by axis
+        self.h_l[:nU], self.h_u[:nU] = self._rate_lo, self._rate_hi
+        self._rate_rows = (self.h_l[0:nU:Nc], self.h_u[0:nU:Nc])   # views: du_0 per axis
+        self._u_lo = np.repeat(self.u_min, Nc)
+        self._u_hi = np.repeat(self.u_max, Nc)
         nzs = [f.shape[1] for f in self.F]
-        Fb = np.zeros((d * Np, sum(nzs)))
-        col = 0
+        self.nz_plane = sum(nzs)
+        self._zsl = [slice(int(o), int(o) + k) for o, k in
+                     zip(np.cumsum([0] + nzs[:-1]), nzs, strict=True)]
+        # the free response of every axis at once: [F_0 z_0, F_1 z_1, ...] by axis
+        Fb = np.zeros((d * Np, self.nz_plane))
         for a in range(d):
-            Fb[a * Np:(a + 1) * Np, col:col + nzs[a]] = self.F[a]
-            col += nzs[a]
+            Fb[a * Np:(a + 1) * Np, self._zsl[a]] = self.F[a]
         self._Fblk = Fb
         self._dist_at = np.cumsum(nzs) - 1                # each axis's disturbance state
-        G = np.zeros((d * Np, d * Nc))                    # outputs from inputs, by axis
+        G = np.zeros((d * Np, nU))                        # outputs from inputs, by axis
         for a in range(d):
             G[a * Np:(a + 1) * Np, a * Nc:(a + 1) * Nc] = self.Gam[a]
         self._Gblk = G
+        self._c = self.c0.copy()
+        self._hu_corr = self.h_u[self.r_corr:self.r_abs]            # a view: the corridor
+        self._NF = np.zeros((Np * self.R, self.nz_plane))   # corridor rows' free part
+        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0),
+        # err = (Fblk z - refs) / sigma: one product with theta = [z | refs (Np, d) | u_prev]
+        s = self.settings
+        sig = np.repeat(self.sigma, Np)                    # by axis, as Fblk's rows
+        He = np.zeros((nU, d * Np))
+        for a in range(d):
+            He[a * Nc:(a + 1) * Nc, a * Np:(a + 1) * Np] = \
+                2.0 * (self.Gam[a] / self.sigma[a]).T * self.w
+        Hz = He @ (Fb / sig[:, None])
+        for a in range(d):
+            Hz[a * Nc:(a + 1) * Nc, self._dist_at[a]] += 2.0 * s.input_weight * self.mult
+        # refs arrive (Np, d) row-major: column j d + a is axis a at step j
+        Hr = -(He / sig[None, :]).reshape(nU, d, Np).transpose(0, 2, 1).reshape(nU, Np * d)
+        Hu = np.zeros((nU, d))
+        Hu[self._first, np.arange(d)] = -2.0 * s.rate_weight
+        self._H = np.hstack([Hz, Hr, Hu])
+        self._theta = np.empty(self.nz_plane + Np * d + d)
         if self.l1:
             Kw, r = self.tracked.size, self.r_abs
             tp, ep, gp = [], [], []
@@ -404,6 +426,12 @@ class PlaneMPC:
             self._ep = np.concatenate(ep)
             self._gp = np.array(gp)
             self.h_u[self._gp[0]:] = 0.0
+            # the tracking errors at the weighted steps, by axis: (d Kw) rows of theta
+            rows = np.concatenate([a * Np + self.tracked for a in range(d)])
+            self._Et = np.hstack([Fb[rows] / sig[rows, None],
+                                  -np.eye(Np * d)[[j * d + a for a in range(d)
+                                                   for j in self.tracked]]
+                                  / sig[rows, None], np.zeros((rows.size, d))])
 
     def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
         """The LP's ``|u + d|`` and ``|du|`` rows this step (the same in both forms): the
@@ -416,81 +444,90 @@ class PlaneMPC:
         h_u[self._gp + Nc] = -u_prev
 
     def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
-        if not hasattr(self, "_first"):
-            self._per_step_data()
-        n = self.d * self.Nc
-        eu = self._E @ u_prev
-        np.add(self._rate_lo, eu, out=self.h_l[:n])
-        np.add(self._rate_hi, eu, out=self.h_u[:n])
+        """The rate rows ``du_0 = u_0 - u_prev``: only their first row per axis moves."""
+        lo, hi = self._rate_rows
+        np.subtract(u_prev, self.rate_max, out=lo)
+        np.add(u_prev, self.rate_max, out=hi)
 
-    def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
+    def solve(self, z: np.ndarray, u_prev: np.ndarray, refs: np.ndarray,
               offsets: np.ndarray) -> MPCSolution:
         """Update the vectors for this step and solve.
 
-        ``z`` augmented states per axis, ``u_prev`` (d,) the inputs applied over the last
-        step, ``refs`` (Np, d) the reference, ``offsets`` (Np, R) the corridor bounds
-        matching the installed normals.
+        ``z`` the plane axes' augmented states stacked (axis by axis, each
+        ``[x_a; d_a]``), ``u_prev`` (d,) the inputs applied over the last step, ``refs``
+        (Np, d) the reference, ``offsets`` (Np, R) the corridor bounds matching the
+        installed normals.
         """
         t0 = time.perf_counter()
-        d, Np, Nc = self.d, self.Np, self.Nc
-        zc = np.concatenate(z)
-        free = (self._Fblk @ zc).reshape(d, Np).T                        # (Np, d)
-        err = (free - refs) / self.sigma                                   # (Np, d)
-        dist = zc[self._dist_at]
-        c = self.c0.copy()
+        th = self._theta
+        nz = self.nz_plane
+        th[:nz] = z
+        th[nz:-self.d] = refs.ravel()
+        th[-self.d:] = u_prev
         h_u = self.h_u
+        c = self._c
         if self.l1:
-            et = err[self.tracked].T.ravel()
-            Kw = self.tracked.size
-            tp = self._tp
-            h_u[tp] = -et
-            h_u[tp + Kw] = et
-            self._l1_input_bounds(dist, u_prev)
+            et = self._Et @ th
+            h_u[self._tp] = -et
+            h_u[self._tp + self.tracked.size] = et
+            self._l1_input_bounds(z[self._dist_at], u_prev)
         else:
-            th = self._theta
-            th[:d * Np] = err.T.ravel()
-            th[d * Np:d * Np + d] = dist
-            th[d * Np + d:] = u_prev
-            c[:d * Nc] = self._H @ th
-        self._c = c
+            np.matmul(self._H, th, out=c[:self.d * self.Nc])
         self._set_rate_bounds(u_prev)
-        h_u[self.r_corr:self.r_abs] = (offsets - np.einsum("jka,ja->jk", self._normals,
-                                                           free)).ravel()
+        np.subtract(offsets.ravel(), self._NF @ z, out=self._hu_corr)
         if self._G_dirty:
-            self.solver.update(c=c, G=self.G, h_l=self.h_l, h_u=h_u)
-            self._G_dirty = False
+            self._update(c=c, h_l=self.h_l, h_u=h_u)
         else:
             self.solver.update(c=c, h_l=self.h_l, h_u=h_u)
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
-        return self._solution(status, free, t0, t1, t2)
+        return self._solution(status, self._Fblk @ z, t0, t1, t2)
+
+    def _update(self, **vectors: np.ndarray) -> None:
+        """PIQP's ``update()`` with this step's vectors, and ``G`` if a new corridor changed
+        it: PIQP's scaling (preconditioner) is computed again only then, the vectors are
+        scaled by the one in force (re-equilibrating every step cost more than the solve
+        at long horizons; the dense form's every-step path calls ``update()`` itself)."""
+        st = self.solver.settings
+        if self._G_dirty:
+            st.preconditioner_reuse_on_update = False
+            self.solver.update(G=self.G, **vectors)
+            self._G_dirty = False
+            st.preconditioner_reuse_on_update = True
+        else:
+            self.solver.update(**vectors)
 
     def _solution(self, status, free: np.ndarray, t0: float, t1: float, t2: float,
                   ) -> MPCSolution:
         """The step's :class:`MPCSolution` from PIQP's result (``free``: the outputs'
-        free response, dense form; the sparse form passes its constant output part)."""
-        d, Nc = self.d, self.Nc
+        free response by axis, dense form; the sparse form passes its constant output
+        part)."""
         res = self.solver.result
         x = res.x
-        ok = status == self._solved_ok and bool(np.isfinite(x).all())
+        ok = status == self._solved_ok
+        if ok:   # finite: one dot product (NaN and inf pass through it; C-level calls only,
+            # ndarray.max/.sum are Python functions, costly at this size)
+            ok = math.isfinite(float(x @ x))
         if ok:
-            U = np.minimum(np.maximum(x[:d * Nc].reshape(d, Nc).T, self.u_min), self.u_max)
-            pred = self._predicted(x, U, free)
-            slack = max(float(x[self.iS:self.iS + self.block[-1] + 1].max()), 0.0)
+            uf = np.minimum(np.maximum(x[:self.nU], self._u_lo), self._u_hi)
+            pred = self._predicted(x, uf, free)
+            slack = max(x[self.iS:self.iS + self._slacks_used].tolist())
+            U = uf.reshape(self.d, self.Nc).T
+            slack = slack if slack > 0.0 else 0.0
             state = "solved"
         else:
-            U = np.full((Nc, d), np.nan)
-            pred = np.full((self.Np, d), np.nan)
+            U = np.full((self.Nc, self.d), np.nan)
+            pred = np.full((self.Np, self.d), np.nan)
             slack = float("nan")
             state = str(status).split(".")[-1].lower()
-        return MPCSolution(u=U[0].copy(), sequence=U, status=state, ok=ok, slack=slack,
+        return MPCSolution(u=U[0], sequence=U, status=state, ok=ok, slack=slack,
                            iterations=int(res.info.iter), solve_ms=1e3 * (t2 - t1),
                            update_ms=1e3 * (t1 - t0), predicted=pred)
 
-    def _predicted(self, x: np.ndarray, U: np.ndarray, free: np.ndarray) -> np.ndarray:
-        return free + (self._Gblk @ U.T.ravel()).reshape(self.d, self.Np).T
-
+    def _predicted(self, x: np.ndarray, uf: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """``(Np, d)`` predicted outputs: free response plus the inputs' ``uf`` (by axis)."""
+        return (free + self._Gblk @ uf).reshape(self.d, self.Np).T
 
 
 def _integrator_direction(A: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -696,8 +733,6 @@ class SparsePlaneMPC(PlaneMPC):
         self.solver.setup(self.P_csc, self.c0.copy(), self.A, self.b, self.G, self.h_l,
                           self.h_u, self.x_l, self.x_u)
         self._solved_ok = piqp.PIQP_SOLVED
-        # per-step scratch: the state columns' cost rows and the tracked columns
-        self._Cz = [self._aug[a][2][0] for a in range(self.d)]
 
     def qp_data(self) -> dict:
         """As :meth:`PlaneMPC.qp_data`, plus the equality rows ``A v = b`` (the model);
@@ -707,23 +742,76 @@ class SparsePlaneMPC(PlaneMPC):
                 "x_l": self.x_l.copy(), "x_u": self.x_u.copy(), "A": self.A.toarray(),
                 "b": self.b.copy()}
 
-    def _abs_bounds(self, z: list[np.ndarray], refs: np.ndarray, u_prev: np.ndarray,
+    def _per_step_data(self) -> None:
+        """As :meth:`PlaneMPC._per_step_data`, plus this form's maps from ``z`` (and
+        ``u_prev``): the constant output part ``out = Mo z``, the model rows' right-hand
+        side ``b = Mb z``, the cost ``c = c0 + Mc [z | u_prev] + (refs at the state
+        columns)``, each built once from the model (:meth:`solve` had them per axis)."""
+        super()._per_step_data()
+        d, Np, Nc, nzp = self.d, self.Np, self.Nc, self.nz_plane
+        s = self.settings
+        Mo = np.zeros((d, nzp))
+        Mb = np.zeros((self.p, nzp))
+        Mc = np.zeros((self.n, nzp + d))
+        czi, cri, czc = [], [], []
+        r0 = 0
+        for a in range(d):
+            A, _, C = self._aug[a]
+            Cz, nz, o, dist = C[0], self.nz[a], self._zsl[a].start, self._dist_at[a]
+            # the prediction relative to where the outputs are now (along the integrator):
+            # the QP's numbers stay the size of the horizon's travel, not of the position
+            p0 = Cz if self._shift[a].any() else np.zeros(nz)
+            Mo[a, o:o + nz] = p0
+            Mo[a, dist] += self._cd[a]
+            for j in range(Np):
+                Mb[r0 + j * nz:r0 + (j + 1) * nz, dist] = self._bd[a]
+            Mb[r0:r0 + nz, o:o + nz] += A @ (np.eye(nz) - np.outer(self._shift[a], p0))
+            r0 += nz * Np
+            if not self.l1:
+                Mc[a * Nc:(a + 1) * Nc, dist] = 2.0 * s.input_weight * self.mult
+                Mc[a * Nc, nzp + a] = -2.0 * s.rate_weight
+                coef = (-2.0 * self.w / self.sigma[a] ** 2)[:, None] * Cz[None, :]   # (Np, nz)
+                zc = self._zcols(a)
+                Mc[zc.ravel(), :nzp] -= coef.ravel()[:, None] * Mo[a][None, :]
+                czi.append(zc.ravel())
+                cri.append(np.repeat(np.arange(Np) * d + a, nz))
+                czc.append(coef.ravel())
+        self._Mo, self._Mb, self._Mc = Mo, Mb, Mc
+        self._zu = np.empty(nzp + d)
+        if not self.l1:
+            self._czi, self._cri = np.concatenate(czi), np.concatenate(cri)
+            self._czc = np.concatenate(czc)
+        # the predicted outputs: each axis's states at each step, gathered, times Cz
+        k = max(self.nz)
+        self._yi = np.zeros((d, Np, k), dtype=np.intp)
+        self._yc = np.zeros((d, 1, k))
+        for a in range(d):
+            self._yi[a, :, :self.nz[a]] = self._zcols(a)
+            self._yc[a, 0, :self.nz[a]] = self._aug[a][2][0]
+        if self.l1:     # the l1 slacks' bounds (_abs_bounds): what does not move, once
+            ulim = np.maximum(np.abs(self.u_min), np.abs(self.u_max))
+            Kw = self.tracked.size
+            rows = np.concatenate([a * Np + self.tracked for a in range(d)])
+            self._Ft = self._Fblk[rows]
+            self._reach_t = np.concatenate([self._reach[a] * ulim[a] for a in range(d)])
+            self._sig_t = np.repeat(self.sigma, Kw)
+            self._ulim1 = ulim + 1.0
+            for a in range(d):
+                self.x_u[self.iG + a * Nc:self.iG + (a + 1) * Nc] = 2.0 * ulim[a] + 1.0
+
+    def _abs_bounds(self, z: np.ndarray, refs: np.ndarray, u_prev: np.ndarray,
                     dist: np.ndarray) -> None:
         """Upper bounds on the l1 slacks that no feasible point reaches (the inputs are
         hard-bounded, so ``|y_j - r_j|``, ``|u + d|`` and ``|du|`` are): they change
         nothing in the optimum but keep the interior point from starting the slacks of a
         tiny weight (W1's 1e-5) at 1e4 and crawling back (PIQP hit its iteration budget
         on the free states' problem without them)."""
-        Kw, Nc = self.tracked.size, self.Nc
-        for a in range(self.d):
-            ulim = max(abs(self.u_min[a]), abs(self.u_max[a]))
-            free = self.F[a][self.tracked] @ z[a]
-            reach = self._reach[a] * ulim
-            self.x_u[self.iT + a * Kw:self.iT + (a + 1) * Kw] = \
-                (np.abs(free - refs[self.tracked, a]) + reach) / self.sigma[a] + 1.0
-            self.x_u[self.iE + a * Nc:self.iE + (a + 1) * Nc] = ulim + abs(dist[a]) + 1.0
-            self.x_u[self.iG + a * Nc:self.iG + (a + 1) * Nc] = 2.0 * ulim + 1.0
-            self.x_u[self.iG + a * Nc] = ulim + abs(u_prev[a]) + 1.0
+        x_u = self.x_u
+        free = self._Ft @ z
+        x_u[self.iT:self.iT + self.nT] = \
+            (np.abs(free - refs[self.tracked].T.ravel()) + self._reach_t) / self._sig_t + 1.0
+        x_u[self.iE:self.iE + self.nE] = np.repeat(self._ulim1 + np.abs(dist), self.Nc)
+        x_u[self.iG + self._first] = self._ulim1 + np.abs(u_prev)
 
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
         """Install the corridor normals ``(Np, R, d)``: only the corridor rows' values of
@@ -739,62 +827,40 @@ class SparsePlaneMPC(PlaneMPC):
         self._G_dirty = True
         return True
 
-    def solve(self, z: list[np.ndarray], u_prev: np.ndarray, refs: np.ndarray,
+    def solve(self, z: np.ndarray, u_prev: np.ndarray, refs: np.ndarray,
               offsets: np.ndarray) -> MPCSolution:
         """As :meth:`PlaneMPC.solve`: the same arguments, the same solution."""
         t0 = time.perf_counter()
-        d, Np, Nc = self.d, self.Np, self.Nc
-        dist = np.array([float(za[-1]) for za in z])
-        c = self.c0.copy()
-        s = self.settings
-        # the prediction relative to where the outputs are now (along the integrator):
-        # the QP's numbers stay the size of the horizon's travel, not of the position
-        xs = [z[a][:-1] if self._has_d[a] else z[a] for a in range(d)]
-        p0 = np.array([float(self._Cz[a] @ xs[a]) if self._shift[a].any() else 0.0
-                       for a in range(d)])
+        out = self._Mo @ z                               # constant part of every output
+        np.matmul(self._Mb, z, out=self.b)
+        h_u, c = self.h_u, self._c
         if self.l1:
+            dist = z[self._dist_at]
             self._abs_bounds(z, refs, u_prev, dist)
-        out = p0 + self._cd * dist                       # constant part of every output
-        refs = refs - out
-        offsets = offsets - self._normals @ out
-        r0 = 0
-        for a in range(d):
-            A = self._aug[a][0]
-            nz = self.nz[a]
-            dterm = self._bd[a] * dist[a]
-            self.b[r0:r0 + nz * Np] = np.tile(dterm, Np)
-            self.b[r0:r0 + nz] += A @ (xs[a] - p0[a] * self._shift[a])
-            r0 += nz * Np
-        if self.l1:
-            h_u, Kw = self.h_u, self.tracked.size
-            ra = (refs[self.tracked] / self.sigma).T.ravel()
+            ra = ((refs[self.tracked] - out) / self.sigma).T.ravel()
             h_u[self._tp] = ra
-            h_u[self._tp + Kw] = -ra
+            h_u[self._tp + self.tracked.size] = -ra
             self._l1_input_bounds(dist, u_prev)
         else:
-            for a in range(d):
-                c[a * Nc:(a + 1) * Nc] = 2.0 * s.input_weight * self.mult * dist[a]
-                c[a * Nc] -= 2.0 * s.rate_weight * u_prev[a]
-                zc = self._zcols(a)
-                c[zc] = (-2.0 * self.w * refs[:, a] / self.sigma[a] ** 2)[:, None] \
-                    * self._Cz[a][None, :]
-        self._c = c
+            zu = self._zu
+            zu[:self.nz_plane] = z
+            zu[self.nz_plane:] = u_prev
+            np.matmul(self._Mc, zu, out=c)
+            c += self.c0
+            c[self._czi] += self._czc * refs.ravel()[self._cri]
         self._set_rate_bounds(u_prev)
-        self.h_u[self.r_corr:self.r_abs] = offsets.ravel()
-        x_u = self.x_u if self.l1 else None
-        if self._G_dirty:
-            self.solver.update(c=c, b=self.b, G=self.G, h_l=self.h_l, h_u=self.h_u, x_u=x_u)
-            self._G_dirty = False
+        np.subtract(offsets.ravel(), (self._normals @ out).ravel(), out=self._hu_corr)
+        if self.l1:
+            self._update(c=c, b=self.b, h_l=self.h_l, h_u=h_u, x_u=self.x_u)
         else:
-            self.solver.update(c=c, b=self.b, h_l=self.h_l, h_u=self.h_u, x_u=x_u)
+            self._update(c=c, b=self.b, h_l=self.h_l, h_u=h_u)
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
         return self._solution(status, out, t0, t1, t2)
 
-    def _predicted(self, x: np.ndarray, U: np.ndarray, out: np.ndarray) -> np.ndarray:
-        return np.stack([x[self._zcols(a)] @ self._Cz[a] for a in range(self.d)],
-                        axis=1) + out
+    def _predicted(self, x: np.ndarray, uf: np.ndarray, out: np.ndarray) -> np.ndarray:
+        return (x[self._yi] * self._yc).sum(axis=2).T + out
 
 
 #: per cost, from this many predicted steps ``form = "auto"`` takes the sparse form: where

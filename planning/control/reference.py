@@ -41,7 +41,9 @@ def _steps(delta: np.ndarray, step_distance: np.ndarray | float) -> np.ndarray:
     sd = np.asarray(step_distance, dtype=float)
     if sd.ndim == 0:
         return np.linalg.norm(delta, axis=-1) / float(sd)
-    return np.max(np.abs(delta) / sd, axis=-1)
+    # the ufunc's reduce: np.max and ndarray.max are Python-level wrappers, and this
+    # runs a few times every control step
+    return np.maximum.reduce(np.abs(delta) / sd, axis=-1)
 
 
 def step_length(direction: np.ndarray, step_distance: np.ndarray | float) -> float:
@@ -82,16 +84,24 @@ def plan_horizon(route: np.ndarray, along: np.ndarray, position: np.ndarray,
     """The reference (method 1, 2 or 3) and the corner each step heads to, at once.
 
     The controller's per-step path (no argument checks: the route was checked when it
-    was set): ``along[m]`` is the steps from ``route[0]`` to ``route[m]`` along the route
-    (``along[0] = 0``, computed once per route), so ``N_m`` costs one displacement.
-    :func:`reference_points` and :func:`horizon_corners` are this with checks.
+    was set): ``along[m] - along[0]`` is the steps from ``route[0]`` to ``route[m]``
+    along the route (a slice of :func:`route_steps`, computed once per route), so ``N_m``
+    costs one displacement. :func:`reference_points` and :func:`horizon_corners` are this
+    with checks.
     """
-    N = along + float(_steps(route[0] - position, step_distance))
+    # (array methods and ufuncs only: numpy's function wrappers cost more than the
+    # arithmetic at these sizes, and this runs every step)
+    if isinstance(step_distance, np.ndarray) and step_distance.ndim == 1:   # Python floats
+        s = max([abs(v) / w for v, w in zip((route[0] - position).tolist(),
+                                            step_distance.tolist(), strict=True)])
+    else:
+        s = float(_steps(route[0] - position, step_distance))
+    N = along + (s - float(along[0]))
     last = route.shape[0] - 1
-    corners = np.minimum(np.searchsorted(np.floor(N), np.arange(1, horizon + 1),
-                                         side="left"), last)
+    # floor(N_m) >= j  <=>  N_m >= j for integer j
+    corners = np.minimum(N.searchsorted(np.arange(1, horizon + 1)), last)
     if method == 2:
-        return route[corners], corners
+        return route.take(corners, axis=0), corners
     if method == 3:
         reachable = int(np.count_nonzero(np.floor(N) <= horizon))
         return np.repeat(route[min(reachable, last)][None, :], horizon, axis=0), corners
