@@ -8,7 +8,12 @@ is also handed to OSQP (sparse matrices, set up once, warm-started, updated with
 vectors) and, for the l1 cost, the LP to HiGHS through scipy.optimize.linprog — the
 stand-in for the report's lpsolve, which took 1–10 s per step (figs. 7.2–7.5). Accuracy:
 the relative objective gap to PIQP's optimum, the largest difference of the applied input.
-After the table, the ratios issue 18 names (one run: this machine's speed varies).
+PIQP and the controller step are timed on a closed loop of their own; the peers get the
+same QPs from a second, identical run (deterministic), so their work does not sit in the
+caches the next timed step uses (they ran between the timed steps before: measured side
+by side, l2 Np = 5, that made the controller step 1.7x and PIQP's solve 1.3x slower,
+0.28 vs 0.16 ms and 0.11 vs 0.085 ms). After the table, the ratios issue 18 names (one
+run: this machine's speed varies).
 
     .venv/bin/python bench/mpc.py [--steps 300] [--horizons 5,50] [--forms dense,sparse]
 """
@@ -28,11 +33,9 @@ def objective(q: dict, x: np.ndarray) -> float:
     return float(0.5 * x @ q["P"] @ x + q["c"] @ x)
 
 
-def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto") -> dict:
-    import osqp
-    import scipy.sparse as sp
-    from scipy.optimize import linprog
-
+def closed_loop(horizon: int, cost: str, steps: int, form: str, each=None):
+    """The closed loop on the loopback plant for ``steps`` steps; ``each(ctl, st)`` after
+    every step. Deterministic: a second run sees the same QPs."""
     from shovel.config.rig import load_config
     from shovel.planning.coarse.field import parse_field
     from shovel.planning.control.controller import PlaneController
@@ -52,17 +55,34 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     plant = LoopbackPlant(models, 0.001, init)
     ctl.reset(plant.counts())
     ctl.set_route(route, fld)
-    piqp_ms, step_ms, osqp_ms, highs_ms = [], [], [], []
-    gap_osqp, gap_highs, du_osqp, du_highs = [], [], [], []
-    solver, pattern = None, None
-    nU = ctl.mpc.d * ctl.mpc.Nc
+    piqp_ms, step_ms = [], []
     for _ in range(steps):
         st = ctl.step(plant.counts(), ctl.dt)
         plant.step(st.inputs, ctl.dt)
         piqp_ms.append(st.solve_ms)
         step_ms.append(st.step_ms)
-        if not with_peers or st.fallback:
-            continue
+        if each is not None:
+            each(ctl, st)
+    return ctl, piqp_ms, step_ms
+
+
+def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto") -> dict:
+    """One row: PIQP and the controller step timed on a run of their own (nothing else
+    between the steps but the plant), then the same run again with the peers handed
+    every step's QP (their work would otherwise sit in the caches the next step uses)."""
+    import osqp
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    ctl, piqp_ms, step_ms = closed_loop(horizon, cost, steps, form)
+    osqp_ms, highs_ms = [], []
+    gap_osqp, gap_highs, du_osqp, du_highs = [], [], [], []
+    peer = {"solver": None, "pattern": None}
+    nU = ctl.mpc.d * ctl.mpc.Nc
+
+    def peers(ctl, st):
+        if st.fallback:
+            return
         q = ctl.mpc.qp_data()
         x_piqp = np.asarray(ctl.mpc.solver.result.x).copy()
         f_piqp = objective(q, x_piqp)
@@ -72,6 +92,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
         lo = np.r_[q["h_l"], beq, q["x_l"]]
         hi = np.r_[q["h_u"], beq, q["x_u"]]
         lo, hi = np.maximum(lo, -1e30), np.minimum(hi, 1e30)
+        solver, pattern = peer["solver"], peer["pattern"]
         same = solver is not None and A.nnz == pattern[0].size and \
             np.array_equal(A.indices, pattern[0]) and np.array_equal(A.indptr, pattern[1])
         if not same:   # a new sparsity pattern (a leg change): set up again, cold
@@ -79,7 +100,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             solver.setup(sp.csc_matrix(np.triu(q["P"])), q["c"], A, lo, hi, verbose=False,
                          eps_abs=1e-6, eps_rel=1e-6, polish=True, warm_start=True,
                          max_iter=20000)
-            pattern = (A.indices.copy(), A.indptr.copy())
+            peer["solver"], peer["pattern"] = solver, (A.indices.copy(), A.indptr.copy())
         else:
             solver.update(q=q["c"], l=lo, u=hi, Ax=A.data)
         t0 = time.perf_counter()
@@ -102,6 +123,9 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             if lp.status == 0:
                 gap_highs.append(abs(lp.fun - f_piqp) / max(1.0, abs(f_piqp)))
                 du_highs.append(float(np.max(np.abs(lp.x[:nU] - x_piqp[:nU]))))
+
+    if with_peers:
+        closed_loop(horizon, cost, steps, form, peers)
 
     def stats(a):
         a = np.asarray(a)

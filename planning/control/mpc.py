@@ -640,6 +640,7 @@ class SparsePlaneMPC(PlaneMPC):
         self._G_indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=self.n))]
                                         ).astype(np.int32)
         self.G = self._csc_G()
+        self._G_data = self.G.data          # the matrix's own values: set_corridor writes them
         # the model: z_j - Az z_j-1 - Bz u_blk(j-1) = (Az z_0 for j = 1, else 0)
         A = np.zeros((self.p, self.n))
         blk = np.minimum(np.arange(Np), Nc - 1)
@@ -784,10 +785,10 @@ class SparsePlaneMPC(PlaneMPC):
         # the predicted outputs: each axis's states at each step, gathered, times Cz
         k = max(self.nz)
         self._yi = np.zeros((d, Np, k), dtype=np.intp)
-        self._yc = np.zeros((d, 1, k))
+        self._yc = np.zeros((d, k, 1))
         for a in range(d):
             self._yi[a, :, :self.nz[a]] = self._zcols(a)
-            self._yc[a, 0, :self.nz[a]] = self._aug[a][2][0]
+            self._yc[a, :self.nz[a], 0] = self._aug[a][2][0]
         if self.l1:     # the l1 slacks' bounds (_abs_bounds): what does not move, once
             ulim = np.maximum(np.abs(self.u_min), np.abs(self.u_max))
             Kw = self.tracked.size
@@ -820,8 +821,7 @@ class SparsePlaneMPC(PlaneMPC):
             return False
         vals = [(normals[:, :, a][:, :, None] * self._aug[a][2][0][self._corr_nz[a]]
                  [None, None, :]).ravel() for a in range(self.d)]
-        self._G_data[self._corr_pos] = np.concatenate(vals)
-        self.G = self._csc_G()
+        self._G_data[self._corr_pos] = np.concatenate(vals)      # in G itself, in place
         self._normals = normals.copy()
         self._corr_key = key
         self._G_dirty = True
@@ -860,7 +860,7 @@ class SparsePlaneMPC(PlaneMPC):
         return self._solution(status, out, t0, t1, t2)
 
     def _predicted(self, x: np.ndarray, uf: np.ndarray, out: np.ndarray) -> np.ndarray:
-        return (x[self._yi] * self._yc).sum(axis=2).T + out
+        return (x[self._yi] @ self._yc)[:, :, 0].T + out     # (d, Np, k) @ (d, k, 1)
 
 
 #: per cost, from this many predicted steps ``form = "auto"`` takes the sparse form: where
