@@ -74,6 +74,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
+    closed_loop(horizon, cost, 30, form)         # warm-up (imports, first set-ups, caches)
     ctl, piqp_ms, step_ms = closed_loop(horizon, cost, steps, form)
     osqp_ms, highs_ms = [], []
     gap_osqp, gap_highs, du_osqp, du_highs = [], [], [], []

@@ -473,7 +473,6 @@ class PlaneController:
             r += k
         self._order = order
         self._counts_of = operator.itemgetter(*order)
-        self._fblock = W
         self._w = np.zeros(n + 2 * k_ax + 1)
         self._w[-1] = 1.0
         self._u = self._w[n:n + k_ax]          # the inputs applied over the last step
@@ -483,6 +482,8 @@ class PlaneController:
             C[i, self._zsl[a]] = self.filters[a].Cz[0]
         self._Cp = C
         self._z_held = [self._Z[self._zsl[a]] for a in self.held]     # views
+        # the update's rows, then the new position's (C z+ = C W w): one product a step
+        self._fblock = np.vstack([W, C @ W[:self.nz_plane]])
 
     @property
     def u_prev(self) -> dict[str, float]:
@@ -493,14 +494,16 @@ class PlaneController:
     def u_prev(self, inputs: Mapping[str, float]) -> None:
         self._u[:] = [float(inputs[a]) for a in self._order]
 
-    def _estimate(self, counts: Mapping[str, float], dt: float) -> None:
+    def _estimate(self, counts: Mapping[str, float], dt: float) -> np.ndarray:
+        """The filters' step on this reading; returns the new plane position."""
         late = abs(dt - self.dt) > 0.01 * self.dt
         if not late:
             w, n, k = self._w, self._Z.size, len(self._order)
             w[:n] = self._Z
             w[n + k:n + 2 * k] = self._counts_of(counts) if k > 1 else [counts[self._order[0]]]
-            np.matmul(self._fblock, w, out=self._Z)
-            return
+            zp = self._fblock @ w
+            self._Z[:] = zp[:n]
+            return zp[n:]
         for a, u in zip(self._order, self._u, strict=True):
             # predict over the step that really elapsed, correct with the gain
             f = self.filters[a]
@@ -508,10 +511,12 @@ class PlaneController:
             Az, Bz = self._filter_matrices(a, dt)
             zp = Az @ f.z + Bz[:, 0] * float(u)
             f.z[:] = zp + f.L[:, 0] * (y - float(f.Cz[0] @ zp))
+        return self.position()
 
-    def _advance(self, p: np.ndarray) -> None:
+    def _advance(self, p: np.ndarray) -> float | None:
         """Drop the next corner once the position is in the next leg's corridor and near
         the corner (or less than a step from it), so the horizon's first corridor holds.
+        Returns the steps to the corner now next (None if not measured: the last leg).
 
         Also when, inside the next corridor and within a horizon of ``near``, the distance
         to the corner has not shrunk for a horizon of steps: a corner the references
@@ -534,7 +539,8 @@ class PlaneController:
                                 self._inside(self.leg + 1, p)):
                 self.leg += 1
             else:
-                break
+                return steps
+        return None
 
     def _inside(self, leg: int, p: np.ndarray) -> bool:
         """Whether ``p`` satisfies every row of leg ``leg``'s corridor."""
@@ -544,10 +550,10 @@ class PlaneController:
     def _plan_step(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
         Np = self.settings.horizon
         if self.mode == "follow" and self.waypoints is not None:
-            self._advance(p)
+            first = self._advance(p)
             k = self.leg + 1
             refs, corners = plan_horizon(self.waypoints[k:], self._along[k:], p,
-                                         self.step_distance, Np, self.method)
+                                         self.step_distance, Np, self.method, first)
             legs, corr = corners, self.corridors
         else:
             if self.hold_point is None:
@@ -590,9 +596,9 @@ class PlaneController:
         dt = self.dt if dt is None else float(dt)
         if not self._initialized:
             self.reset(counts)
+            p = self.position()
         else:
-            self._estimate(counts, dt if math.isfinite(dt) and dt > 0 else self.dt)
-        p = self.position()
+            p = self._estimate(counts, dt if math.isfinite(dt) and dt > 0 else self.dt)
         t1 = time.perf_counter()
         refs, normals, offsets, key = self._plan_step(p)
         self.mpc.set_corridor(normals, key)

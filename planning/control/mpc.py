@@ -358,9 +358,10 @@ class PlaneMPC:
         return True
 
     def _corridor_free_part(self, normals: np.ndarray) -> None:
-        """``a_jk . (free response at j)`` as one matrix on ``z`` (``NF``), per corridor."""
+        """``a_jk . (free response at j)`` as rows on ``z`` of the step's one product."""
         Fr = self._Fblk.reshape(self.d, self.Np, self.nz_plane)
-        self._NF = np.einsum("jka,ajc->jkc", normals, Fr).reshape(-1, self.nz_plane)
+        self._Theta[self._at_corr, :self.nz_plane] = \
+            np.einsum("jka,ajc->jkc", normals, Fr).reshape(-1, self.nz_plane)
         self._normals = normals.copy()
 
     def _per_step_data(self) -> None:
@@ -393,7 +394,6 @@ class PlaneMPC:
         self._Gblk = G
         self._c = self.c0.copy()
         self._hu_corr = self.h_u[self.r_corr:self.r_abs]            # a view: the corridor
-        self._NF = np.zeros((Np * self.R, self.nz_plane))   # corridor rows' free part
         # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0),
         # err = (Fblk z - refs) / sigma: one product with theta = [z | refs (Np, d) | u_prev]
         s = self.settings
@@ -409,7 +409,7 @@ class PlaneMPC:
         Hr = -(He / sig[None, :]).reshape(nU, d, Np).transpose(0, 2, 1).reshape(nU, Np * d)
         Hu = np.zeros((nU, d))
         Hu[self._first, np.arange(d)] = -2.0 * s.rate_weight
-        self._H = np.hstack([Hz, Hr, Hu])
+        H = np.hstack([Hz, Hr, Hu])
         self._theta = np.empty(self.nz_plane + Np * d + d)
         if self.l1:
             Kw, r = self.tracked.size, self.r_abs
@@ -426,12 +426,22 @@ class PlaneMPC:
             self._ep = np.concatenate(ep)
             self._gp = np.array(gp)
             self.h_u[self._gp[0]:] = 0.0
-            # the tracking errors at the weighted steps, by axis: (d Kw) rows of theta
             rows = np.concatenate([a * Np + self.tracked for a in range(d)])
-            self._Et = np.hstack([Fb[rows] / sig[rows, None],
-                                  -np.eye(Np * d)[[j * d + a for a in range(d)
-                                                   for j in self.tracked]]
-                                  / sig[rows, None], np.zeros((rows.size, d))])
+            # the tracking errors at the weighted steps, by axis (its rows replace H's)
+            H = np.hstack([Fb[rows] / sig[rows, None],
+                           -np.eye(Np * d)[[j * d + a for a in range(d)
+                                            for j in self.tracked]]
+                           / sig[rows, None], np.zeros((rows.size, d))])
+        # every product of the step at once, Theta @ theta: the cost's c_U (l1: the
+        # tracking errors), the corridor rows' free part a_jk . F_j z (set_corridor writes
+        # it), the outputs' free response F z (for the predictions), by rows
+        nH, nC = H.shape[0], Np * self.R
+        self._Theta = np.zeros((nH + nC + d * Np, self._theta.size))
+        self._Theta[:nH] = H
+        self._Theta[nH + nC:, :self.nz_plane] = Fb
+        self._at_corr = slice(nH, nH + nC)
+        self._at_free = slice(nH + nC, None)
+        self._nH = nH
 
     def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
         """The LP's ``|u + d|`` and ``|du|`` rows this step (the same in both forms): the
@@ -466,15 +476,16 @@ class PlaneMPC:
         th[-self.d:] = u_prev
         h_u = self.h_u
         c = self._c
+        prod = self._Theta @ th
         if self.l1:
-            et = self._Et @ th
+            et = prod[:self._nH]
             h_u[self._tp] = -et
             h_u[self._tp + self.tracked.size] = et
             self._l1_input_bounds(z[self._dist_at], u_prev)
         else:
-            np.matmul(self._H, th, out=c[:self.d * self.Nc])
+            c[:self._nH] = prod[:self._nH]
         self._set_rate_bounds(u_prev)
-        np.subtract(offsets.ravel(), self._NF @ z, out=self._hu_corr)
+        np.subtract(offsets.ravel(), prod[self._at_corr], out=self._hu_corr)
         if self._G_dirty:
             self._update(c=c, h_l=self.h_l, h_u=h_u)
         else:
@@ -482,7 +493,7 @@ class PlaneMPC:
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
-        return self._solution(status, self._Fblk @ z, t0, t1, t2)
+        return self._solution(status, prod[self._at_free], t0, t1, t2)
 
     def _update(self, **vectors: np.ndarray) -> None:
         """PIQP's ``update()`` with this step's vectors, and ``G`` if a new corridor changed

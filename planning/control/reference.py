@@ -79,19 +79,22 @@ def _check(route: np.ndarray, position: np.ndarray, step_distance, horizon: int
 
 
 def plan_horizon(route: np.ndarray, along: np.ndarray, position: np.ndarray,
-                 step_distance: np.ndarray | float, horizon: int, method: int
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 step_distance: np.ndarray | float, horizon: int, method: int,
+                 first: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The reference (method 1, 2 or 3) and the corner each step heads to, at once.
 
     The controller's per-step path (no argument checks: the route was checked when it
     was set): ``along[m] - along[0]`` is the steps from ``route[0]`` to ``route[m]``
     along the route (a slice of :func:`route_steps`, computed once per route), so ``N_m``
-    costs one displacement. :func:`reference_points` and :func:`horizon_corners` are this
-    with checks.
+    costs one displacement (``first``, the steps from ``position`` to ``route[0]``, if the
+    caller has it). :func:`reference_points` and :func:`horizon_corners` are this with
+    checks.
     """
     # (array methods and ufuncs only: numpy's function wrappers cost more than the
     # arithmetic at these sizes, and this runs every step)
-    if isinstance(step_distance, np.ndarray) and step_distance.ndim == 1:   # Python floats
+    if first is not None:
+        s = first
+    elif isinstance(step_distance, np.ndarray) and step_distance.ndim == 1:  # Python floats
         s = max([abs(v) / w for v, w in zip((route[0] - position).tolist(),
                                             step_distance.tolist(), strict=True)])
     else:
