@@ -86,12 +86,18 @@ def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
     chain = _Chain(w, idx, a[idx], d / length[:, None], length)
     tol = STEP_TOL * max(polyline_length(w), 1e-300)
     chain.sweeps(1, tol)                   # near the minimum at once (closed form)
+    before = None
     for _ in range(NEWTON_STEPS):
         moved = chain.newton()
         if 0 <= moved <= tol:
             return chain.w                 # converged (quadratically)
         if moved < 0:
             break                          # no Newton step shortens the route
+        # converging quadratically (e_k+1 = C e_k^2, C from the last two steps): the step
+        # that would follow is below the tolerance, so this one needs no confirming step
+        if before is not None and moved < before and moved * (moved / before) ** 2 <= tol:
+            return chain.w
+        before = moved
     chain.sweeps(MAX_SWEEPS, tol)
     return chain.w
 
