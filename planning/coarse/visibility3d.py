@@ -292,9 +292,14 @@ def _in_face_candidates(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
 
 
 def runs_in_union_interior(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
-                           maxs: np.ndarray, tol: float) -> np.ndarray:
+                           maxs: np.ndarray, tol: float, seams_only: bool = False
+                           ) -> np.ndarray:
     """Whether each segment has a piece longer than ``tol`` in the interior of the union of
     the closed boxes — exact, for any segment (used for those lying in face planes).
+    ``seams_only``: only where two or more closed boxes meet the segment (False for the
+    others: a segment that meets one box only is in the union's interior only inside that
+    box's open interior, which the open-box test decides; this spares the cutting for
+    the common case of a leg along one box's face).
 
     The segment is cut at every parameter where it enters or leaves a closed box it meets;
     on each open piece the boxes containing the point and the point's position in each of
@@ -325,9 +330,12 @@ def runs_in_union_interior(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
         t0_parts.append(t0[meet])
         t1_parts.append(t1[meet])
     seg, box = np.concatenate(seg_parts), np.concatenate(box_parts)
+    t0, t1 = np.concatenate(t0_parts), np.concatenate(t1_parts)
+    if seams_only and seg.size:
+        shared = np.bincount(seg, minlength=m)[seg] >= 2
+        seg, box, t0, t1 = seg[shared], box[shared], t0[shared], t1[shared]
     if not seg.size:
         return out
-    t0, t1 = np.concatenate(t0_parts), np.concatenate(t1_parts)
     # cuts: 0 and 1 of every segment met by a box, and the pairs' clip ends
     segs_met = np.unique(seg)
     cut_seg = np.concatenate([segs_met, segs_met, seg, seg])
@@ -379,7 +387,8 @@ class FaceSeams:
         out = np.zeros(p.shape[0], dtype=bool)
         flat = np.nonzero(_in_face_candidates(p, q, self.mins, self.maxs))[0]
         if flat.size:
-            out[flat] = runs_in_union_interior(p[flat], q[flat], self.mins, self.maxs, tol)
+            out[flat] = runs_in_union_interior(p[flat], q[flat], self.mins, self.maxs, tol,
+                                               seams_only=True)
         return out
 
 
