@@ -30,6 +30,8 @@ the graph's own route, which is free).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from shovel.planning.coarse.boxes import solid_boxes
@@ -120,32 +122,35 @@ class _Chain:
     def sweeps(self, n: int, tol: float) -> None:
         """Closed-form moves of the odd, then the even bends (module docstring)."""
         w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
-        for _ in range(n):
-            moved = 0.0
-            for g in self.groups:
-                k = idx[g]
-                prev, nxt = w[k - 1], w[k + 1]
-                sp = np.einsum("ij,ij->i", prev - a0[g], u[g])        # along the line
-                sq = np.einsum("ij,ij->i", nxt - a0[g], u[g])
-                rp = np.linalg.norm(prev - a0[g] - sp[:, None] * u[g], axis=1)   # from it
-                rq = np.linalg.norm(nxt - a0[g] - sq[:, None] * u[g], axis=1)
-                both = rp + rq
-                cur = np.einsum("ij,ij->i", w[k] - a0[g], u[g])
-                with np.errstate(divide="ignore", invalid="ignore"):
+        # (ufuncs and einsum only: this runs on every 3D plan, numpy's Python-level
+        # wrappers such as norm, clip and np.max cost more than the arithmetic here)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for _ in range(n):
+                moved = 0.0
+                for g in self.groups:
+                    k, ag, ug = idx[g], a0[g], u[g]
+                    dp, dq = w[k - 1] - ag, w[k + 1] - ag
+                    sp = np.einsum("ij,ij->i", dp, ug)                 # along the line
+                    sq = np.einsum("ij,ij->i", dq, ug)
+                    ep, eq = dp - sp[:, None] * ug, dq - sq[:, None] * ug
+                    rp = np.sqrt(np.einsum("ij,ij->i", ep, ep))        # from it
+                    rq = np.sqrt(np.einsum("ij,ij->i", eq, eq))
+                    both = rp + rq
+                    cur = np.einsum("ij,ij->i", w[k] - ag, ug)
                     s = np.where(both > 0, sp + (sq - sp) * rp / both, cur)
-                s = np.clip(s, 0.0, length[g])
-                moved = max(moved, float(np.max(np.abs(s - cur))))
-                w[k] = a0[g] + s[:, None] * u[g]
-            if moved <= tol:
-                return
+                    s = np.minimum(np.maximum(s, 0.0), length[g])
+                    moved = max(moved, float(np.maximum.reduce(np.abs(s - cur))))
+                    w[k] = ag + s[:, None] * ug
+                if moved <= tol:
+                    return
 
     def newton(self) -> float:
         """One projected Newton step on all bends (the length's gradient and its
         tridiagonal Hessian in the positions ``s``), halved until the route is shorter;
         returns how far the bends moved (-1 when no step shortens it)."""
         w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
-        leg = np.diff(w, axis=0)                                   # (K-1, 3)
-        ell = np.maximum(np.linalg.norm(leg, axis=1), 1e-300)
+        leg = w[1:] - w[:-1]                                       # (K-1, 3)
+        ell = np.maximum(np.sqrt(np.einsum("ij,ij->i", leg, leg)), 1e-300)
         n = leg / ell[:, None]
         s = np.einsum("ij,ij->i", w[idx] - a0, u)
         grad = np.einsum("ij,ij->i", u, n[idx - 1] - n[idx])
@@ -166,26 +171,26 @@ class _Chain:
         act = np.nonzero(~held)[0]
         if not act.size:
             return 0.0                     # every bend held by its bound: a minimum
-        h = hess[np.ix_(act, act)]
+        h = hess if act.size == m else hess[np.ix_(act, act)]
         h = h + np.eye(act.size) * (1e-12 * max(float(np.trace(h)) / act.size, 1e-300))
         try:
             step = np.linalg.solve(h, -grad[act])
         except np.linalg.LinAlgError:
             return -1.0
-        if not np.all(np.isfinite(step)):
+        if not math.isfinite(float(step @ step)):
             return -1.0
         before = float(ell.sum())
         full = np.zeros(m)
         full[act] = step
         # a step too small to change the length measurably is taken (the quadratic
         # regime: it is the exact minimum to rounding)
-        small = float(np.max(np.abs(step))) <= NEWTON_SMALL * before
+        small = float(np.maximum.reduce(np.abs(step))) <= NEWTON_SMALL * before
         for _ in range(30):
-            trial = np.clip(s + full, 0.0, length)
+            trial = np.minimum(np.maximum(s + full, 0.0), length)
             cand = w.copy()
             cand[idx] = a0 + trial[:, None] * u
             if small or _length(cand) < before:
-                moved = float(np.max(np.abs(trial - s)))
+                moved = float(np.maximum.reduce(np.abs(trial - s)))
                 self.w[:] = cand
                 return moved
             full *= 0.5
