@@ -394,8 +394,32 @@ class PlaneMPC:
         self._Gblk = G
         self._c = self.c0.copy()
         self._hu_corr = self.h_u[self.r_corr:self.r_abs]            # a view: the corridor
-        # l2: c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first (Dm' e0 = e0),
-        # err = (Fblk z - refs) / sigma: one product with theta = [z | refs (Np, d) | u_prev]
+        if self.l1:
+            Kw, r = self.tracked.size, self.r_abs
+            tp, ep, gp = [], [], []
+            for a in range(d):
+                tp.append(r + a * 2 * Kw + np.arange(Kw))
+            r += 2 * Kw * d
+            for a in range(d):
+                ep.append(r + a * 2 * Nc + np.arange(Nc))
+            r += 2 * Nc * d
+            for a in range(d):
+                gp.append(r + a * 2 * Nc)
+            self._tp = np.concatenate(tp)
+            self._ep = np.concatenate(ep)
+            self._gp = np.array(gp)
+            self.h_u[self._gp[0]:] = 0.0
+        self._step_products()
+
+    def _step_products(self) -> None:
+        """This form's every-step product ``Θ θ`` (:meth:`solve`), built once.
+
+        l2: ``c_U = H err + 2 rho_u mult dist - 2 rho_du u_prev e_first`` (``Dm' e0 = e0``)
+        with ``err = (Fblk z - refs) / sigma``: linear in ``θ = [z | refs (Np, d) | u_prev]``;
+        l1: the tracking errors at the weighted steps instead of ``c_U`` (the cost is fixed).
+        """
+        d, Np, Nc, Fb = self.d, self.Np, self.Nc, self._Fblk
+        nU = d * Nc
         s = self.settings
         sig = np.repeat(self.sigma, Np)                    # by axis, as Fblk's rows
         He = np.zeros((nU, d * Np))
@@ -412,29 +436,15 @@ class PlaneMPC:
         H = np.hstack([Hz, Hr, Hu])
         self._theta = np.empty(self.nz_plane + Np * d + d)
         if self.l1:
-            Kw, r = self.tracked.size, self.r_abs
-            tp, ep, gp = [], [], []
-            for a in range(d):
-                tp.append(r + a * 2 * Kw + np.arange(Kw))
-            r += 2 * Kw * d
-            for a in range(d):
-                ep.append(r + a * 2 * Nc + np.arange(Nc))
-            r += 2 * Nc * d
-            for a in range(d):
-                gp.append(r + a * 2 * Nc)
-            self._tp = np.concatenate(tp)
-            self._ep = np.concatenate(ep)
-            self._gp = np.array(gp)
-            self.h_u[self._gp[0]:] = 0.0
             rows = np.concatenate([a * Np + self.tracked for a in range(d)])
             # the tracking errors at the weighted steps, by axis (its rows replace H's)
             H = np.hstack([Fb[rows] / sig[rows, None],
                            -np.eye(Np * d)[[j * d + a for a in range(d)
                                             for j in self.tracked]]
                            / sig[rows, None], np.zeros((rows.size, d))])
-        # every product of the step at once, Theta @ theta: the cost's c_U (l1: the
-        # tracking errors), the corridor rows' free part a_jk . F_j z (set_corridor writes
-        # it), the outputs' free response F z (for the predictions), by rows
+        # every product of the step at once, Θ θ: the cost's c_U (l1: the tracking
+        # errors), the corridor rows' free part a_jk . F_j z (set_corridor writes it), the
+        # outputs' free response F z (for the predictions), by rows
         nH, nC = H.shape[0], Np * self.R
         self._Theta = np.zeros((nH + nC + d * Np, self._theta.size))
         self._Theta[:nH] = H
@@ -487,7 +497,7 @@ class PlaneMPC:
         self._set_rate_bounds(u_prev)
         np.subtract(offsets.ravel(), prod[self._at_corr], out=self._hu_corr)
         if self._G_dirty:
-            self._update(c=c, h_l=self.h_l, h_u=h_u)
+            self._update_with_G(c=c, h_l=self.h_l, h_u=h_u)
         else:
             self.solver.update(c=c, h_l=self.h_l, h_u=h_u)
         t1 = time.perf_counter()
@@ -495,19 +505,15 @@ class PlaneMPC:
         t2 = time.perf_counter()
         return self._solution(status, prod[self._at_free], t0, t1, t2)
 
-    def _update(self, **vectors: np.ndarray) -> None:
-        """PIQP's ``update()`` with this step's vectors, and ``G`` if a new corridor changed
-        it: PIQP's scaling (preconditioner) is computed again only then, the vectors are
-        scaled by the one in force (re-equilibrating every step cost more than the solve
-        at long horizons; the dense form's every-step path calls ``update()`` itself)."""
+    def _update_with_G(self, **vectors: np.ndarray) -> None:
+        """PIQP's ``update()`` with a new corridor's ``G`` and this step's vectors. PIQP's
+        scaling (preconditioner) is computed again only here; every other update reuses
+        it (re-equilibrating at every update cost more than the solve at long horizons)."""
         st = self.solver.settings
-        if self._G_dirty:
-            st.preconditioner_reuse_on_update = False
-            self.solver.update(G=self.G, **vectors)
-            self._G_dirty = False
-            st.preconditioner_reuse_on_update = True
-        else:
-            self.solver.update(**vectors)
+        st.preconditioner_reuse_on_update = False
+        self.solver.update(G=self.G, **vectors)
+        self._G_dirty = False
+        st.preconditioner_reuse_on_update = True
 
     def _solution(self, status, free: np.ndarray, t0: float, t1: float, t2: float,
                   ) -> MPCSolution:
@@ -754,12 +760,11 @@ class SparsePlaneMPC(PlaneMPC):
                 "x_l": self.x_l.copy(), "x_u": self.x_u.copy(), "A": self.A.toarray(),
                 "b": self.b.copy()}
 
-    def _per_step_data(self) -> None:
-        """As :meth:`PlaneMPC._per_step_data`, plus this form's maps from ``z`` (and
-        ``u_prev``): the constant output part ``out = Mo z``, the model rows' right-hand
-        side ``b = Mb z``, the cost ``c = c0 + Mc [z | u_prev] + (refs at the state
-        columns)``, each built once from the model (:meth:`solve` had them per axis)."""
-        super()._per_step_data()
+    def _step_products(self) -> None:
+        """This form's maps from ``z`` (and ``u_prev``): the constant output part
+        ``out = Mo z``, the model rows' right-hand side ``b = Mb z``, the cost
+        ``c = c0 + Mc [z | u_prev] + (refs at the state columns)``, each built once from
+        the model."""
         d, Np, Nc, nzp = self.d, self.Np, self.Nc, self.nz_plane
         s = self.settings
         Mo = np.zeros((d, nzp))
@@ -861,10 +866,13 @@ class SparsePlaneMPC(PlaneMPC):
             c[self._czi] += self._czc * refs.ravel()[self._cri]
         self._set_rate_bounds(u_prev)
         np.subtract(offsets.ravel(), (self._normals @ out).ravel(), out=self._hu_corr)
+        vectors = dict(c=c, b=self.b, h_l=self.h_l, h_u=h_u)
         if self.l1:
-            self._update(c=c, b=self.b, h_l=self.h_l, h_u=h_u, x_u=self.x_u)
+            vectors["x_u"] = self.x_u
+        if self._G_dirty:
+            self._update_with_G(**vectors)
         else:
-            self._update(c=c, b=self.b, h_l=self.h_l, h_u=h_u)
+            self.solver.update(**vectors)
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
