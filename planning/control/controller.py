@@ -284,7 +284,6 @@ class PlaneController:
         self.backoff = np.array([0.5 * abs(self.gain[a]) * self.u_lim * self.dt
                                  + s.backoff_counts * self.upc[a] for a in P])
         self.tolerance = np.array([s.arrive_tolerance_counts * self.upc[a] for a in P])
-        self._tolerance = self.tolerance.tolist()
         # within this many steps of a corner the leg may advance (_advance)
         self._near = 1.0 + float(_steps(2.0 * self.backoff, self.step_distance))
         self._slack_tol = 1e-6 * float(np.max(self.step_distance))
@@ -506,11 +505,8 @@ class PlaneController:
             return zp[n:]
         for a, u in zip(self._order, self._u, strict=True):
             # predict over the step that really elapsed, correct with the gain
-            f = self.filters[a]
-            y = self.to_units[a](float(counts[a]))
-            Az, Bz = self._filter_matrices(a, dt)
-            zp = Az @ f.z + Bz[:, 0] * float(u)
-            f.z[:] = zp + f.L[:, 0] * (y - float(f.Cz[0] @ zp))
+            self.filters[a].update(self.to_units[a](float(counts[a])), float(u),
+                                   *self._filter_matrices(a, dt))
         return self.position()
 
     def _advance(self, p: np.ndarray) -> float | None:
@@ -643,8 +639,7 @@ class PlaneController:
             arrived_distance=math.sqrt(float(off @ off)),
             update_ms=0.0 if sol is None else sol.update_ms, step_ms=1e3 * (t2 - t0),
             slack=slack, iterations=0 if sol is None else sol.iterations, leg=self.leg,
-            arrived=all(abs(o) <= t for o, t in zip(off.tolist(), self._tolerance,
-                                                    strict=True)),
+            arrived=bool(np.logical_and.reduce(np.abs(off) <= self.tolerance)),
             predicted=None if sol is None else sol.predicted,
             disturbance={a: self.filters[a].disturbance for a in self.axes}, detail=detail)
 

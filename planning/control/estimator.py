@@ -104,12 +104,17 @@ class KalmanFilter:
         self.z[-1] = 0.0                # in place: the controller's stacked state views it
         self.z[:-1] = rest_state(self.model, y)
 
-    def update(self, y: float, u_prev: float) -> np.ndarray:
+    def update(self, y: float, u_prev: float, Az: np.ndarray | None = None,
+               Bz: np.ndarray | None = None) -> np.ndarray:
         """One step: predict with the input applied over the last step, correct with ``y``.
 
-        Returns the corrected augmented state (also kept in ``self.z``, in place).
+        ``Az``, ``Bz``: the prediction over a step other than the design step (a late
+        cycle), corrected with the same gain. Returns the corrected augmented state (also
+        kept in ``self.z``, in place).
         """
-        zp = self.Az @ self.z + self.Bz[:, 0] * u_prev
+        Az = self.Az if Az is None else Az
+        Bz = self.Bz if Bz is None else Bz
+        zp = Az @ self.z + Bz[:, 0] * u_prev
         self.z[:] = zp + self.L[:, 0] * (y - float(self.Cz[0] @ zp))
         return self.z
 
