@@ -24,6 +24,8 @@ import argparse
 import os
 import platform
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from _machine import cpu_model  # bench/_machine.py, beside this file
@@ -33,7 +35,9 @@ def objective(q: dict, x: np.ndarray) -> float:
     return float(0.5 * x @ q["P"] @ x + q["c"] @ x)
 
 
-def closed_loop(horizon: int, cost: str, steps: int, form: str, each=None):
+def closed_loop(horizon: int, cost: str, steps: int, form: str,
+                each: Callable[[Any, Any], None] | None = None
+                ) -> tuple[Any, list[float], list[float]]:
     """The closed loop on the loopback plant for ``steps`` steps; ``each(ctl, st)`` after
     every step. Deterministic: a second run sees the same QPs."""
     from shovel.config.rig import load_config
