@@ -18,7 +18,9 @@ The writer thread owns the file:
 * small chunks, closed and flushed to the operating system at least every
   ``flush_interval`` seconds, so a killed process loses at most that, plus the writer's
   lag (:attr:`McapLogger.lag`: how long the oldest queued record has waited; the daemon
-  publishes it in the state and faults past ``[log] max_lag``);
+  publishes it in the state and faults past ``[log] max_lag``); ``fsync``-ed to the disk
+  every ``fsync_interval`` by a thread of its own (:class:`_Fsyncer`: a busy disk's sync
+  took 0.2-0.4 s, which on the writer thread was lag);
 * a refused request is logged as a digest of what came in (size, SHA-256, the first
   bytes), at most ``refused_per_s`` a second (:meth:`McapLogger.log_request`); the ones
   over the rate are counted, and the next logged refusal and the closing record say how
@@ -45,6 +47,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -183,6 +186,68 @@ class ForeignSchema:
 _STOP = object()
 _FLUSH = object()
 _REOPEN = object()
+
+
+class _Fsyncer:
+    """The periodic ``fsync`` on a thread of its own, off the writer's path.
+
+    On a busy disk one ``fsync`` took 0.2-0.4 s (measured beside a process writing
+    256 MB files with ``conv=fsync``): on the writer thread that was the writer's lag,
+    and past ``[log] max_lag`` a ``log_failed`` fault that stops the rig. The writer
+    asks (:meth:`request`, never waits; at most one sync outstanding) and closes or
+    replaces its file only inside :meth:`closing`, so a sync never meets a closed (or
+    reused) descriptor. A failed sync is kept and raised on the writer's next
+    :meth:`check`, which abandons the file like a failed write.
+    """
+
+    def __init__(self, stats: LoggerStats) -> None:
+        self._stats = stats
+        # held by a sync, while the file changes, and by the writer's own syncs (so the
+        # time spent syncing adds up exactly)
+        self.lock = threading.Lock()
+        self._wanted = threading.Event()
+        self._fd: int | None = None
+        self._error: OSError | None = None
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="mcap-fsync", daemon=True)
+        self._thread.start()
+
+    def request(self, fd: int) -> None:
+        self._fd = fd
+        self._wanted.set()
+
+    def check(self) -> None:
+        """Raise the error of a sync that failed since the last check."""
+        e, self._error = self._error, None
+        if e is not None:
+            raise e
+
+    def closing(self) -> threading.Lock:
+        """Hold while the file is closed or replaced (``with fsyncer.closing(): ...``)."""
+        self._fd = None
+        return self.lock
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stopping = True
+        self._wanted.set()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            self._wanted.wait()
+            self._wanted.clear()
+            if self._stopping:
+                return
+            with self.lock:
+                fd = self._fd
+                if fd is None:
+                    continue
+                t0 = time.perf_counter()
+                try:
+                    os.fsync(fd)
+                except OSError as e:
+                    self._error = e
+                self._stats.writer_s["fsync"] += time.perf_counter() - t0
 
 
 def request_digest(payload: bytes | int, head: int = HEAD_BYTES) -> dict:
@@ -332,6 +397,7 @@ class McapLogger:
         self._stream = None
         self._channels: dict[str, int] = {}
         self._closed = False
+        self._fsyncer: _Fsyncer | None = None
 
     # -- the loop's side -------------------------------------------------------------
     def log(self, topic: str, message: dict | bytes | str,
@@ -460,6 +526,8 @@ class McapLogger:
         """Open the first file and start the writer thread; returns the file's path."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._open_file()
+        if self.fsync_interval > 0:
+            self._fsyncer = _Fsyncer(self.stats)
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
         self._thread.start()
         return self.paths[-1]
@@ -565,9 +633,14 @@ class McapLogger:
             self._stream.flush()
             os.fsync(self._stream.fileno())
         finally:
-            self._stream.close()
+            with self._file_closing():
+                self._stream.close()
             self._writer = None
             self._stream = None
+
+    def _file_closing(self) -> Any:
+        """A context to close or replace the file in (:meth:`_Fsyncer.closing`)."""
+        return self._fsyncer.closing() if self._fsyncer is not None else nullcontext()
 
     def _write(self, topic: str, t: int, data: bytes) -> None:
         t0 = time.perf_counter()
@@ -610,6 +683,10 @@ class McapLogger:
                      "writer_s": dict(st.writer_s), "max_lag_s": st.max_lag})
 
     def _flush_file(self, fsync: bool = False) -> None:
+        """Close the open chunk and hand the file to the OS; ``fsync``: also to the disk,
+        now (a flush asked for, a reopen). The periodic fsync is the fsync thread's."""
+        if self._fsyncer is not None:
+            self._fsyncer.check()   # a periodic sync that failed fails the file here
         t0 = time.perf_counter()
         self._writer.flush()  # closes the open chunk, writes it and its message index
         t1 = time.perf_counter()
@@ -619,9 +696,15 @@ class McapLogger:
         now = self.clock()
         self._last_flush = now
         self._dirty = False
-        if fsync or (self.fsync_interval > 0 and now - self._last_fsync >= self.fsync_interval):
-            os.fsync(self._stream.fileno())
-            self.stats.writer_s["fsync"] += time.perf_counter() - t1
+        if fsync:
+            with self._fsyncer.lock if self._fsyncer is not None else nullcontext():
+                t1 = time.perf_counter()
+                os.fsync(self._stream.fileno())
+                self.stats.writer_s["fsync"] += time.perf_counter() - t1
+            self._last_fsync = now
+        elif self._fsyncer is not None and now - self._last_fsync >= self.fsync_interval:
+            self._stream.flush()
+            self._fsyncer.request(self._stream.fileno())
             self._last_fsync = now
 
     def _run(self) -> None:
@@ -662,6 +745,8 @@ class McapLogger:
             self.error = e
         finally:
             self._guarded(self._finish_file)
+            if self._fsyncer is not None:
+                self._fsyncer.stop()
 
     def _guarded(self, fn, *args: Any) -> None:
         """Run a writing step; an OSError abandons the file instead of ending the thread."""
@@ -699,7 +784,8 @@ class McapLogger:
         self._write_error = e
         stream, self._writer, self._stream = self._stream, None, None
         try:
-            stream.close()
+            with self._file_closing():
+                stream.close()
         except OSError:
             pass  # closing flushes the buffer, which fails the same way
         # which of the records since the last good flush reached the file whole is only

@@ -1,19 +1,26 @@
-"""The flight recorder when the disk is full: nothing readable is lost, nothing is silent.
+"""The flight recorder when the disk is full, slow or failing: nothing readable is lost,
+nothing is silent, the writer keeps up.
 
-The writer runs in a child process under a file-size limit (``RLIMIT_FSIZE``: a write past
-it fails with EFBIG, as a full disk fails with ENOSPC), so the test needs no privileges.
+The full disk: the writer runs in a child process under a file-size limit
+(``RLIMIT_FSIZE``: a write past it fails with EFBIG, as a full disk fails with ENOSPC), so
+the test needs no privileges. The slow and the failing disk: the real logger on a real
+file, with ``os.fsync`` made to take 0.4 s (what it took beside a busy writer) or to fail
+with EIO.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 
 import pytest
 
-from shovel.daemon.logger import read_log
+from shovel.daemon.logger import McapLogger, read_log
 
 WRITER = textwrap.dedent("""
     import json, resource, sys, time
@@ -60,3 +67,61 @@ def test_full_disk_abandons_the_file_counts_the_loss_and_reopens(tmp_path):
     # still have reached the file whole, so it over-counts by at most one chunk of records.
     overcount = sum(map(len, cycles)) + r["lost"] + r["dropped"] - 2400
     assert 0 <= overcount <= 4096 // 120
+
+
+# -- a slow or failing disk sync ---------------------------------------------------------
+
+def _steady_records(lg, seconds: float, period: float = 0.005) -> tuple[int, float]:
+    """Log a /state record every ``period`` for ``seconds``; (records, the largest lag)."""
+    n, worst = 0, 0.0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        lg.log("/state", {"cycle": n, "pad": "x" * 200})
+        n += 1
+        worst = max(worst, lg.lag)
+        time.sleep(period)
+    return n, worst
+
+
+def test_a_slow_disk_sync_does_not_hold_up_the_writer(tmp_path, monkeypatch):
+    """A busy disk took 0.2-0.4 s an fsync (docs/reliability.md): the periodic sync runs
+    beside the writer, which keeps draining the queue meanwhile; every record is written."""
+    import shovel.daemon.logger as logger_module
+
+    real, syncs = logger_module.os.fsync, []
+
+    def slow_fsync(fd):
+        syncs.append((threading.current_thread().name, time.monotonic()))
+        time.sleep(0.4)
+        real(fd)
+
+    monkeypatch.setattr(logger_module.os, "fsync", slow_fsync)
+    lg = McapLogger(tmp_path, compression="none", flush_interval=0.02, fsync_interval=0.1)
+    lg.start()
+    n, worst = _steady_records(lg, 2.0)
+    lg.close()
+    assert worst < 0.15, f"the writer fell {worst:.3f} s behind while a sync took 0.4 s"
+    periodic = [t for name, t in syncs if name == "mcap-fsync"]
+    assert len(periodic) >= 3                    # the periodic syncs did run, one at a time
+    assert all(b - a >= 0.39 for a, b in zip(periodic, periodic[1:], strict=False))
+    assert [name for name, _ in syncs if name != "mcap-fsync"] == ["mcap-writer"]  # close
+    log = read_log(lg.paths[0], {"/state"})
+    assert log.finalized and [m.data["cycle"] for m in log.messages] == list(range(n))
+
+
+def test_a_failing_disk_sync_abandons_the_file_like_a_failed_write(tmp_path, monkeypatch):
+    import shovel.daemon.logger as logger_module
+
+    def failing_fsync(fd):
+        raise OSError(errno.EIO, "Input/output error")
+
+    lg = McapLogger(tmp_path, compression="none", flush_interval=0.02, fsync_interval=0.1)
+    lg.start()
+    monkeypatch.setattr(logger_module.os, "fsync", failing_fsync)
+    _steady_records(lg, 0.6)
+    assert lg.failure is not None and "Input/output error" in lg.failure
+    assert lg.stats.lost > 0 and lg.error is None   # counted, and the writer thread lives
+    monkeypatch.undo()
+    assert lg.reopen()                              # a new part, written again
+    lg.close()
+    assert len(lg.paths) == 2 and read_log(lg.paths[1], {"/state"}).finalized
