@@ -50,9 +50,20 @@ RATE_FLOOR = 0.75 / STEP
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory):
+def shared_rig(tmp_path_factory):
     with running_rig(tmp_path_factory.mktemp("faults"), fault_injection=True) as r:
         yield r
+
+
+@pytest.fixture
+def rig(shared_rig):
+    """The module's daemon, out of any fault an earlier test failed to clear (so that one
+    failure is reported once, not again by every test after it)."""
+    d, c, rec = shared_rig
+    if rec.last()["mode"] == "fault":
+        assert c.query("sim", {"clear": True})["accepted"]
+        reset(c, rec)
+    return shared_rig
 
 
 def fault_state(rec: Recorder, kind: str, cycles: int) -> dict:
