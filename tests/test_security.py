@@ -291,11 +291,15 @@ def test_a_connection_that_never_logs_in_is_closed_after_accept_timeout(rig_tls,
 
 
 @contextmanager
-def over_the_cap(rig: Rig, user: str, cap: int = 8):
+def over_the_cap(rig: Rig, user: str, reference, cap: int = 8):
     """Open ``cap + 2`` sessions as ``user``, each subscribing to the state; yields how
-    many states each got in 2 s (~66 at 0.03 s a cycle), with the sessions still open."""
+    many states each got in a 2 s window (~66 at 0.03 s a cycle), with the sessions still
+    open, and how many ``reference`` (a session under no cap) got in the same window: the
+    daemon's own rate, which a busy machine lowers for every watcher alike."""
     got: dict[int, list] = {}
+    ref: list = []
     sessions = []
+    reference.declare_subscriber(f"shovel/{RIG}/state", lambda smp: ref.append(1))
     try:
         for k in range(cap + 2):
             got[k] = []
@@ -308,13 +312,25 @@ def over_the_cap(rig: Rig, user: str, cap: int = 8):
                                  lambda smp, k=k: got[k].append(smp.payload.to_bytes()))
             time.sleep(0.2)
         time.sleep(1.0)
-        start = {k: len(v) for k, v in got.items()}
+        start, ref_start = {k: len(v) for k, v in got.items()}, len(ref)
         time.sleep(2.0)   # a window after the last one opened: a cut-off session
         #                   reconnects, and gets a few states before it is cut off again
-        yield [len(got[k]) - start[k] for k in sorted(got)]
+        counts = [len(got[k]) - start[k] for k in sorted(got)]
+        yield counts, len(ref) - ref_start
     finally:
         for v in sessions:
             v.close()
+
+
+def watching(counts: list[int], ref: int) -> bool:
+    """Every session got (nearly) what the uncapped reference got."""
+    return ref > 20 and all(n >= 0.8 * ref for n in counts)
+
+
+def cut_off(counts: list[int], ref: int) -> bool:
+    """Every session was connected for under a third of the window (a cut-off one
+    reconnects about once a second and is closed again as its link comes up)."""
+    return all(n < ref / 3 for n in counts)
 
 
 def test_a_user_over_the_session_cap_is_cut_off_and_an_operator_still_stops(rig_mtls):
@@ -323,13 +339,20 @@ def test_a_user_over_the_session_cap_is_cut_off_and_an_operator_still_stops(rig_
     daemon, and an operator still logs in and stops the rig (docs/security.md)."""
     rig = rig_mtls
     with zenoh.open(rig.config("viewer")) as first, \
-            over_the_cap(rig, "viewer", cap=7) as counts:
-        assert all(n > 40 for n in counts[:7]), counts       # with `first`, 8 watch
-        assert all(n < 20 for n in counts[7:]), counts       # the rest are cut off
+            over_the_cap(rig, "viewer", first, cap=7) as (counts, ref):
+        assert watching(counts[:7], ref), (counts, ref)      # with `first`, 8 watch
+        assert cut_off(counts[7:], ref), (counts, ref)       # the rest are cut off
         assert len(watch_state(first, 0.3)) > 3              # the first one never was
         with zenoh.open(rig.config("operator")) as op:       # same address, another user
             assert command(op, "cmd", {"cmd": "stop"})[0]["accepted"] is True
             assert command(op, "cmd", {"cmd": "arm"})[0]["accepted"] is True
+
+
+def at_second_address(rig: Rig, user: str) -> zenoh.Config:
+    """``user``'s config, connecting from 127.0.0.2 (another client address)."""
+    cfg = rig.config(user)
+    cfg.insert_json5("connect/endpoints", json.dumps([f"{rig.endpoint}#bind=127.0.0.2:0"]))
+    return cfg
 
 
 def test_with_logins_the_session_cap_is_per_client_address(rig_tls):
@@ -337,10 +360,9 @@ def test_with_logins_the_session_cap_is_per_client_address(rig_tls):
     the cap counts the sessions of one client address: 127.0.0.1 is cut off past 8, an
     operator connecting from 127.0.0.2 gets in."""
     rig = rig_tls
-    with over_the_cap(rig, "viewer") as counts:
-        assert all(n > 40 for n in counts[:8]) and all(n < 20 for n in counts[8:]), counts
-        cfg = rig.config("operator")
-        cfg.insert_json5("connect/endpoints",
-                         json.dumps([f"{rig.endpoint}#bind=127.0.0.2:0"]))
+    with zenoh.open(at_second_address(rig, "viewer")) as other, \
+            over_the_cap(rig, "viewer", other) as (counts, ref):
+        assert watching(counts[:8], ref) and cut_off(counts[8:], ref), (counts, ref)
+        cfg = at_second_address(rig, "operator")
         with zenoh.open(cfg) as op:
             assert command(op, "cmd", {"cmd": "hold"})[0]["accepted"] is True
