@@ -42,6 +42,11 @@ from shovel.daemon.sdnotify import Notifier
 from shovel.daemon.viz import Viz, scene_schemas
 from shovel.planning.coarse.space import space_of
 
+#: Added to a goal's reason when its route could not keep the controller's clearance.
+NO_ROOM_NOTE = ("; the rig or the goal lies within the controller's clearance of an "
+                "obstacle (or a gap is narrower than twice it): planned around the margin "
+                "alone, so the route may run along a face within an encoder count")
+
 
 @dataclass
 class DaemonSettings:
@@ -472,7 +477,7 @@ class Daemon:
             check_target(field, req.target, self._travel, self.s.daemon.margin, self.cfg.plane)
             spec = self.controller.route_spec()
             try:
-                plan, route = self._plan_route(spec, field, start, req)
+                plan, route, with_room = self._plan_route(spec, field, start, req)
             except ShovelError as e:
                 raise self._where_the_rig_is(e, start, field) from None
             if prep.get("moving"):           # the move went on meanwhile: join it
@@ -496,6 +501,7 @@ class Daemon:
         fid = dict(prep.get("field_id") or {"name": field.name,
                                              "version": prep["field_version"]})
         self.logger.log("/plan", {"id": goal_id, **plan_json, "planning_ms": planning_ms,
+                                  "clearance": with_room,
                                   "field": field.to_json(), "field_id": fid,
                                   "start": np.asarray(start).tolist()})
         self.viz.set_plan(plan_json, field, req.target.tolist())
@@ -503,15 +509,17 @@ class Daemon:
                  "reason": f"planned: {len(plan.waypoints)} waypoints, length "
                            f"{plan.length:.6g}, from "
                            f"({', '.join(f'{v:g}' for v in start)}), on field "
-                           f"{field.name!r} version {prep['field_version']}",
-                 "plan": plan_json, "field": fid}
+                           f"{field.name!r} version {prep['field_version']}"
+                           + ("" if with_room else NO_ROOM_NOTE),
+                 "plan": plan_json, "field": fid, "clearance": with_room}
         self._log_goal({"id": goal_id, "event": "accepted", "request": request,
                         "target": req.target.tolist(), "start": np.asarray(start).tolist(),
                         "accepted": True, "reason": reply["reason"], "field": fid})
         return reply
 
     def _plan_route(self, spec: Any, field: Any, start: Any, req: Any) -> tuple:
-        """The plan and its prepared route, from the planner process.
+        """The plan, its prepared route and whether it keeps the controller's clearance,
+        from the planner process.
 
         Planned around the boxes grown by the margin and then by the controller's
         clearance (its corridor tightening, ``spec.backoff``:
@@ -532,13 +540,14 @@ class Daemon:
         work = self.cfg.limits.max_route_work
         grown = base.grown(margin)
         try:
-            return self.planner.plan_route(spec, work, obstacles=grown, margin=0.0,
-                                           field=room_for_control(grown, spec.backoff), **kw)
+            return (*self.planner.plan_route(spec, work, obstacles=grown, margin=0.0,
+                                             field=room_for_control(grown, spec.backoff),
+                                             **kw), True)
         except (PlanningTimeout, PlannerFailed):
             raise
         except PlanningError:           # no route with the room: the margin's, below
             pass
-        return self.planner.plan_route(spec, work, field=base, margin=margin, **kw)
+        return (*self.planner.plan_route(spec, work, field=base, margin=margin, **kw), False)
 
     def _goal_field(self, req: Any) -> dict | None:
         """A goal's own field: None if it is the active one; else the reply of replacing

@@ -185,6 +185,23 @@ def test_goal_through_the_narrow_passage_arrives_without_collision(daemon, strea
     assert len(states) > 30 and {s["mode"] for s in states} >= {"moving", "arrived"}
     assert not points_in_obstacles(FIELD.mins, FIELD.maxs, plane).any()
     assert np.linalg.norm(plane[-1] - target) <= 1.0
+    assert result["clearance"] is True and "margin alone" not in result["reason"]
+
+
+def test_a_goal_within_the_clearance_of_a_face_is_said_so(daemon, stream):
+    """A goal a quarter of a count (0.009 deg) off the slot's left block: no route keeps
+    the controller's clearance there (issue 18), so the daemon plans around the margin
+    alone and says so; the goal is still reached (the soak's one goal that touched)."""
+    target = [5.008771765999021, 29.262402155579306]
+    assert not points_in_obstacles(FIELD.mins, FIELD.maxs, np.array([target])).any()
+    out = subprocess.run(SHOVEL + ["goal", *map(str, target), "--wait", "--json",
+                                   "--connect", daemon.endpoint, "--timeout", "90"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr + out.stdout
+    result = json.loads(out.stdout)
+    assert result["accepted"] and result["arrived"], result
+    assert result["clearance"] is False
+    assert "within the controller's clearance" in result["reason"], result["reason"]
 
 
 def test_watch_once_and_cmd(daemon):
