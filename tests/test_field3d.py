@@ -14,7 +14,12 @@ from shovel.planning.coarse.boxes import direction_blocked, direction_code, soli
 from shovel.planning.coarse.field import load_field, parse_field, points_in_obstacles
 from shovel.planning.coarse.planner import plan, polyline_length
 from shovel.planning.coarse.search import dijkstra
-from shovel.planning.coarse.visibility import VisibilityGraph, segments_clear, visibility_graph
+from shovel.planning.coarse.visibility import (
+    SegmentTest,
+    VisibilityGraph,
+    segments_clear,
+    visibility_graph,
+)
 from shovel.planning.coarse.visibility3d import DEFAULT_PIECES, edge_points, graph_nodes_3d
 
 #: The over-the-wall case: start, goal and the exact shortest length (unfold the wall).
@@ -147,6 +152,28 @@ def test_segments_match_the_sampling_oracle_on_grid_fields():
         q[:60, 0] = p[:60, 0]           # many segments in face planes, along edges
         q[:30, 1] = p[:30, 1]
         assert np.array_equal(segments_clear(p, q, f), sampled_clear(p, q, f))
+
+
+def test_prepared_segment_test_matches_the_oracle_also_beyond_its_scale():
+    """SegmentTest (the field's scale, boxes and seams found once; the graph's, reused
+    by the slide) answers as segments_clear and the sampling oracle, also for segments
+    reaching past the scale it was made at (then it falls back to the one-shot test)."""
+    rng = np.random.default_rng(5)
+    for _ in range(15):
+        f = grid_field(rng, int(rng.integers(1, 6)))
+        p = rng.integers(0, 11, (160, 3)) / 2
+        q = rng.integers(0, 11, (160, 3)) / 2
+        q[:60, 0] = p[:60, 0]
+        q[:30, 1] = p[:30, 1]
+        test = SegmentTest.of(f, p, q)
+        assert test.scale == 8.0                       # coordinates up to 5
+        q[150:] = q[150:] * 2.0 + 1.0                  # up to 11: past the scale of 8
+        want = segments_clear(p, q, f)
+        assert np.array_equal(test(p, q), want)
+        assert np.array_equal(want[:150], sampled_clear(p[:150], q[:150], f))
+    g = field([([0, 0, 0], [1, 1, 1])], start=[-1, -1, -1], goal=[2, 2, 2])
+    graph = visibility_graph(g, g.start, g.goal)
+    assert graph.segment_test.scale == 4.0 and graph.segment_test.original is g
 
 
 def test_seams_of_every_kind_are_blocked():

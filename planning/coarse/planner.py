@@ -75,7 +75,7 @@ class Plan:
         return waypoints
 
     @staticmethod
-    def refine(waypoints: np.ndarray, field: Field) -> np.ndarray:
+    def refine(waypoints: np.ndarray, field: Field, graph: VisibilityGraph) -> np.ndarray:
         """The graph route's bends improved off the graph (in the plane, where routes bend
         only at corners, they are already exact)."""
         return waypoints
@@ -204,7 +204,7 @@ def plan(field: Field, start: Any = None, goal: Any = None, margin: float = 0.0,
     waypoints = result.bends(_drop_repeats(graph.points[path]))
     graph_length = polyline_length(waypoints)
     if slide:
-        waypoints = result.bends(result.refine(waypoints, grown))
+        waypoints = result.bends(result.refine(waypoints, grown, graph))
     length = polyline_length(waypoints)
     return result.found(path, waypoints=waypoints, length=length, graph_length=graph_length,
                         segments=line_segments(waypoints), smooth_length=length, **common)

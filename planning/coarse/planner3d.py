@@ -61,12 +61,13 @@ class Plan3D(Plan):
         return merge_straight(waypoints)
 
     @staticmethod
-    def refine(waypoints: np.ndarray, field: Field) -> np.ndarray:
+    def refine(waypoints: np.ndarray, field: Field, graph: VisibilityGraph) -> np.ndarray:
         """The bends inside box edges slid along them to the shortest route of the edge
-        sequence, every leg kept free (:func:`.slide3d.slide_bends`)."""
+        sequence, every leg kept free (:func:`.slide3d.slide_bends`, with the graph's own
+        segment test)."""
         from shovel.planning.coarse.slide3d import slide_bends
 
-        return slide_bends(waypoints, field)
+        return slide_bends(waypoints, field, graph.segment_test)
 
     @staticmethod
     def no_route_hint(graph: VisibilityGraph) -> str:

@@ -31,12 +31,16 @@ the graph's own route, which is free).
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from shovel.planning.coarse.boxes import solid_boxes
 from shovel.planning.coarse.field import Field
 from shovel.planning.coarse.planner import polyline_length
+
+if TYPE_CHECKING:
+    from shovel.planning.coarse.visibility import SegmentTest
 
 #: Sweeps at most, and the stop: no bend moved more than this fraction of the route length.
 MAX_SWEEPS = 400
@@ -86,7 +90,7 @@ def shortest_along_edges(w: np.ndarray, a: np.ndarray, b: np.ndarray,
     if not idx.size:
         return w
     chain = _Chain(w, idx, a[idx], d / length[:, None], length)
-    tol = STEP_TOL * max(polyline_length(w), 1e-300)
+    tol = STEP_TOL * max(_length(w), 1e-300)
     chain.sweeps(1, tol)                   # near the minimum at once (closed form)
     before = None
     for _ in range(NEWTON_STEPS):
@@ -111,25 +115,30 @@ NEWTON_SMALL = 1e-6
 
 
 class _Chain:
-    """The bends ``w[idx]`` on the lines ``a0 + s u``, ``s`` in ``[0, length]``."""
+    """The bends ``w[idx]`` on the lines ``a0 + s u``, ``s`` in ``[0, length]``; what
+    depends only on the lines is indexed once here."""
 
     def __init__(self, w: np.ndarray, idx: np.ndarray, a0: np.ndarray, u: np.ndarray,
                  length: np.ndarray) -> None:
         self.w, self.idx, self.a0, self.u, self.length = w, idx, a0, u, length
-        self.groups = [g for g in (np.arange(0, idx.size, 2), np.arange(1, idx.size, 2))
+        # per sweep group: the bends, their neighbours' rows, their lines
+        self.groups = [(idx[g], idx[g] - 1, idx[g] + 1, a0[g], u[g], length[g])
+                       for g in (np.arange(0, idx.size, 2), np.arange(1, idx.size, 2))
                        if g.size]
+        self.legs_in_out = np.stack([idx - 1, idx])       # each bend's incoming, outgoing leg
+        self.joined = np.nonzero(idx[1:] == idx[:-1] + 1)[0]   # bends joined by a leg
+        self.uu = np.einsum("ij,ij->i", u[self.joined], u[self.joined + 1])
 
     def sweeps(self, n: int, tol: float) -> None:
         """Closed-form moves of the odd, then the even bends (module docstring)."""
-        w, idx, a0, u, length = self.w, self.idx, self.a0, self.u, self.length
+        w = self.w
         # (ufuncs and einsum only: this runs on every 3D plan, numpy's Python-level
         # wrappers such as norm, clip and np.max cost more than the arithmetic here)
         with np.errstate(divide="ignore", invalid="ignore"):
             for _ in range(n):
                 moved = 0.0
-                for g in self.groups:
-                    k, ag, ug = idx[g], a0[g], u[g]
-                    dp, dq = w[k - 1] - ag, w[k + 1] - ag
+                for k, before, after, ag, ug, lg in self.groups:
+                    dp, dq = w[before] - ag, w[after] - ag
                     sp = np.einsum("ij,ij->i", dp, ug)                 # along the line
                     sq = np.einsum("ij,ij->i", dq, ug)
                     ep, eq = dp - sp[:, None] * ug, dq - sq[:, None] * ug
@@ -138,7 +147,7 @@ class _Chain:
                     both = rp + rq
                     cur = np.einsum("ij,ij->i", w[k] - ag, ug)
                     s = np.where(both > 0, sp + (sq - sp) * rp / both, cur)
-                    s = np.minimum(np.maximum(s, 0.0), length[g])
+                    s = np.minimum(np.maximum(s, 0.0), lg)
                     moved = max(moved, float(np.maximum.reduce(np.abs(s - cur))))
                     w[k] = ag + s[:, None] * ug
                 if moved <= tol:
@@ -153,18 +162,16 @@ class _Chain:
         ell = np.maximum(np.sqrt(np.einsum("ij,ij->i", leg, leg)), 1e-300)
         n = leg / ell[:, None]
         s = np.einsum("ij,ij->i", w[idx] - a0, u)
-        grad = np.einsum("ij,ij->i", u, n[idx - 1] - n[idx])
+        un_in, un_out = np.einsum("ij,kij->ki", u, n[self.legs_in_out])
+        grad = un_in - un_out                                      # u . (n_in - n_out)
         # P_j = (I - n n^T) / l_j: u^T P u' = (u.u' - (u.n)(u'.n)) / l
-        un_in, un_out = np.einsum("ij,ij->i", u, n[idx - 1]), np.einsum("ij,ij->i", u, n[idx])
-        diag = (1.0 - un_in ** 2) / ell[idx - 1] + (1.0 - un_out ** 2) / ell[idx]
+        ell_in, ell_out = ell[self.legs_in_out]
+        diag = (1.0 - un_in * un_in) / ell_in + (1.0 - un_out * un_out) / ell_out
         m = idx.size
         hess = np.diag(diag)
-        nb = np.nonzero(idx[1:] == idx[:-1] + 1)[0]                 # bends joined by a leg
-        if nb.size:
-            j = idx[nb]                                            # the leg between them
-            uu = np.einsum("ij,ij->i", u[nb], u[nb + 1])
-            off = -(uu - np.einsum("ij,ij->i", u[nb], n[j])
-                    * np.einsum("ij,ij->i", u[nb + 1], n[j])) / ell[j]
+        nb = self.joined
+        if nb.size:           # the leg between bends nb and nb + 1: nb's out, nb + 1's in
+            off = -(self.uu - un_out[nb] * un_in[nb + 1]) / ell_out[nb]
             hess[nb, nb + 1] = hess[nb + 1, nb] = off
         # variables held at a bound that the gradient pushes against stay
         held = ((s <= 0) & (grad > 0)) | ((s >= length) & (grad < 0))
@@ -172,7 +179,7 @@ class _Chain:
         if not act.size:
             return 0.0                     # every bend held by its bound: a minimum
         h = hess if act.size == m else hess[np.ix_(act, act)]
-        h = h + np.eye(act.size) * (1e-12 * max(float(np.trace(h)) / act.size, 1e-300))
+        h.flat[::act.size + 1] += 1e-12 * max(float(diag[act].sum()) / act.size, 1e-300)
         try:
             step = np.linalg.solve(h, -grad[act])
         except np.linalg.LinAlgError:
@@ -203,15 +210,19 @@ def _length(w: np.ndarray) -> float:
     return float(np.sqrt(np.einsum("ij,ij->i", d, d)).sum())
 
 
-def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
+def slide_bends(waypoints: np.ndarray, field: Field,
+                test: SegmentTest | None = None) -> np.ndarray:
     """The route ``waypoints`` (K, 3) of a 3D plan with every bend that lies inside a box
     edge slid along it to the shortest route of its edge sequence, keeping every leg free
-    (module docstring). Bends at corners, the start and the goal stay."""
-    from shovel.planning.coarse.visibility import segments_clear
+    (module docstring). Bends at corners, the start and the goal stay. ``test``: the
+    segment test of ``field`` (the graph's, :attr:`VisibilityGraph.segment_test
+    <shovel.planning.coarse.visibility.VisibilityGraph.segment_test>`), else made here."""
+    from shovel.planning.coarse.visibility import SegmentTest
 
     w0 = np.asarray(waypoints, dtype=float)
     if w0.shape[0] < 3:
         return w0
+    test = SegmentTest.of(field, w0) if test is None else test
     a, b, on_edge = bend_edges(w0, field)
     free = on_edge.copy()
     free[0] = free[-1] = False
@@ -220,13 +231,13 @@ def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
         if not free.any():
             break
         w = shortest_along_edges(w0, a, b, free)
-        clear = segments_clear(w[:-1], w[1:], field)
+        clear = test(w[:-1], w[1:])
         if clear.all():
             length = polyline_length(w)
             return w if length <= best_length else best
         # the longest free step towards it: the length is convex along w0 -> w, so
         # every step shortens the route (all steps tested in one call)
-        blend = _longest_free_step(w0, w, field)
+        blend = _longest_free_step(w0, w, test)
         if blend is not None and polyline_length(blend) < best_length:
             best, best_length = blend, polyline_length(blend)
         bad = np.nonzero(~clear)[0]
@@ -239,14 +250,13 @@ def slide_bends(waypoints: np.ndarray, field: Field) -> np.ndarray:
 _STEPS = np.arange(15, 0, -1) / 16.0
 
 
-def _longest_free_step(w0: np.ndarray, w: np.ndarray, field: Field) -> np.ndarray | None:
+def _longest_free_step(w0: np.ndarray, w: np.ndarray,
+                       test: SegmentTest) -> np.ndarray | None:
     """``w0 + s (w - w0)`` for the largest ``s`` of :data:`_STEPS` whose legs are all
     free (every leg tested exactly), or None."""
-    from shovel.planning.coarse.visibility import segments_clear
-
     routes = w0[None] + _STEPS[:, None, None] * (w - w0)[None]          # (S, K, 3)
     p = routes[:, :-1].reshape(-1, 3)
     q = routes[:, 1:].reshape(-1, 3)
-    ok = segments_clear(p, q, field).reshape(len(_STEPS), -1).all(axis=1)
+    ok = test(p, q).reshape(len(_STEPS), -1).all(axis=1)
     first = np.nonzero(ok)[0]
     return routes[first[0]] if first.size else None

@@ -117,6 +117,8 @@ class VisibilityGraph:
     node_set : how the nodes were chosen where that needs saying (in a 3D field the
         :class:`~shovel.planning.coarse.visibility3d.Nodes3D` of the edge points), else
         None (the plane's corners).
+    segment_test : the :class:`SegmentTest` the graph was built with (its field's scale,
+        boxes and seams), for testing other segments on the same field.
     """
 
     points: np.ndarray
@@ -128,6 +130,7 @@ class VisibilityGraph:
     unpruned: np.ndarray | None = None
     pruned: bool = True
     node_set: Any = None
+    segment_test: Any = dc_field(default=None, repr=False, compare=False)
     _adjacency: Adjacency | None = dc_field(default=None, repr=False, compare=False)
 
     @property
@@ -186,7 +189,8 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
     Exact up to a length tolerance of ``REL_TOL`` times the field's size: running along an edge
     (or a face) or through a corner is allowed, running along a seam is not (§4.1,
     docs/reference.md). Vectorized: boxes are sorted by distance from each segment's start and
-    tested in rounds (module docstring). Any dimension.
+    tested in rounds (module docstring). Any dimension. For many calls on one field,
+    :class:`SegmentTest` finds the field's scale, solid boxes and seams once.
 
     Parameters
     ----------
@@ -200,28 +204,67 @@ def segments_clear(p: np.ndarray, q: np.ndarray, field: Field, check_bounds: boo
     -------
     (M,) bool.
     """
-    pieces = space_of(field.dim).visibility
     p = np.atleast_2d(np.asarray(p, dtype=float))
     q = np.atleast_2d(np.asarray(q, dtype=float))
-    scale = power_of_two_scale(field, p, q)
-    if scale != 1.0:
-        field, p, q, seams = divided(field, scale), p / scale, q / scale, None
-    tol = REL_TOL * field.scale()
-    ok = np.ones(p.shape[0], dtype=bool)
-    if check_bounds:
-        ok &= points_in_bounds(field, p) & points_in_bounds(field, q)
-    mins, maxs = solid_boxes(field.mins, field.maxs)
-    if mins.shape[0] == 0:
+    test = SegmentTest.of(field, p, q, seams=seams)
+    return test.scaled(p / test.scale, q / test.scale, check_bounds)
+
+
+@dataclass(frozen=True)
+class SegmentTest:
+    """:func:`segments_clear` on one field, with the field divided by its power-of-two
+    scale (:func:`~shovel.planning.coarse.boxes.power_of_two_scale`), its solid boxes and
+    its seams found once: the visibility graph's test, kept on the graph for the 3D slide
+    (:attr:`VisibilityGraph.segment_test`), which tests its moved legs with it."""
+
+    original: Field
+    field: Field            # divided by scale
+    scale: float
+    tol: float
+    mins: np.ndarray
+    maxs: np.ndarray
+    seams: Any
+
+    @classmethod
+    def of(cls, field: Field, *points: np.ndarray, seams: Any = None) -> SegmentTest:
+        """The test of ``field`` at the scale that covers it and ``points`` (``seams``:
+        the field's, if already computed, used when the scale is 1)."""
+        scale = power_of_two_scale(field, *points)
+        if scale != 1.0:
+            field_s, seams = divided(field, scale), None
+        else:
+            field_s = field
+        mins, maxs = solid_boxes(field_s.mins, field_s.maxs)
+        if seams is None:
+            seams = bounded_seams(space_of(field.dim).visibility, field_s, mins, maxs)
+        return cls(original=field, field=field_s, scale=scale,
+                   tol=REL_TOL * field_s.scale(), mins=mins, maxs=maxs, seams=seams)
+
+    def __call__(self, p: np.ndarray, q: np.ndarray, check_bounds: bool = True) -> np.ndarray:
+        """:func:`segments_clear` of ``p -> q`` (field units) on this field."""
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if p.size and max(float(np.abs(p).max()), float(np.abs(q).max())) >= self.scale:
+            return segments_clear(p, q, self.original, check_bounds)   # beyond the scale
+        return self.scaled(p / self.scale, q / self.scale, check_bounds)
+
+    def scaled(self, p: np.ndarray, q: np.ndarray, check_bounds: bool = True) -> np.ndarray:
+        """The test of ``p -> q`` given already divided by :attr:`scale`."""
+        field = self.field
+        ok = np.ones(p.shape[0], dtype=bool)
+        if check_bounds:
+            ok &= points_in_bounds(field, p) & points_in_bounds(field, q)
+        mins, maxs = self.mins, self.maxs
+        if mins.shape[0] == 0:
+            return ok
+        point = np.nonzero(ok & np.all(p == q, axis=1))[0]  # a point lies in an interior or not
+        if point.size:
+            ok[point] = ~points_in_obstacles(mins, maxs, p[point])
+        idx = np.nonzero(ok)[0]
+        ok[idx] = clear_sorted(p[idx], q[idx], mins, maxs, self.tol)
+        idx = np.nonzero(ok)[0]
+        ok[idx] = ~self.seams.blocked(p[idx], q[idx], self.tol)
         return ok
-    seams = bounded_seams(pieces, field, mins, maxs) if seams is None else seams
-    point = np.nonzero(ok & np.all(p == q, axis=1))[0]  # a point lies in an interior or not
-    if point.size:
-        ok[point] = ~points_in_obstacles(mins, maxs, p[point])
-    idx = np.nonzero(ok)[0]
-    ok[idx] = clear_sorted(p[idx], q[idx], mins, maxs, tol)
-    idx = np.nonzero(ok)[0]
-    ok[idx] = ~seams.blocked(p[idx], q[idx], tol)
-    return ok
 
 
 def bounded_seams(pieces: GraphPieces, field: Field, mins: np.ndarray,
@@ -268,20 +311,20 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
     """
     pieces = space_of(field.dim).visibility
     start, goal = np.asarray(start, dtype=float), np.asarray(goal, dtype=float)
-    scale = power_of_two_scale(field, start, goal)
-    field, start, goal = divided(field, scale), start / scale, goal / scale
+    test = SegmentTest.of(field, start, goal)
+    scale, field, mins, maxs = test.scale, test.field, test.mins, test.maxs
+    start, goal = start / scale, goal / scale
     eps = None if eps is None else float(eps) / scale
     points, blocked, node_set = pieces.nodes(field, start, goal, spacing, scale)
-    mins, maxs = solid_boxes(field.mins, field.maxs)
-    seams = bounded_seams(pieces, field, mins, maxs)
+    seams = test.seams
     terminal = np.zeros(points.shape[0], dtype=bool)
     terminal[:2] = True
     test_all = count_unpruned or keep_unpruned or not (prune and eps is None)
     edges, kept = _visible_pairs(points, blocked, terminal, mins, maxs, seams,
-                                 REL_TOL * field.scale(), pieces, test_all, progress)
+                                 test.tol, pieces, test_all, progress)
     if prune and eps is not None:
-        kept = keep_by_extension(points, edges, terminal, eps, lambda p, q: segments_clear(
-            p, q, field, check_bounds=False, seams=seams))
+        kept = keep_by_extension(points, edges, terminal, eps,
+                                 lambda p, q: test.scaled(p, q, check_bounds=False))
     unpruned = edges if keep_unpruned else None
     n_unpruned = int(edges.shape[0]) if test_all else -1
     if prune:
@@ -290,7 +333,8 @@ def visibility_graph(field: Field, start: np.ndarray, goal: np.ndarray, prune: b
     lengths = np.sqrt(np.einsum("ij,ij->i", d, d)) * scale
     return VisibilityGraph(points=points * scale, edges=edges.astype(np.int64),
                            lengths=lengths, start=0, goal=1, edges_unpruned=n_unpruned,
-                           unpruned=unpruned, pruned=prune, node_set=node_set)
+                           unpruned=unpruned, pruned=prune, node_set=node_set,
+                           segment_test=test)
 
 
 def _visible_pairs(points: np.ndarray, blocked: np.ndarray, terminal: np.ndarray,

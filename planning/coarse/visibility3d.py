@@ -94,6 +94,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from dataclasses import field as dc_field
 from functools import partial
 from typing import Any
 
@@ -266,20 +267,31 @@ def graph_nodes_3d(field: Field, start: np.ndarray, goal: np.ndarray,
 # seams: segments in face planes
 
 
+def _face_orders(mins: np.ndarray, maxs: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per axis ``k`` and side (the ``mins``, then the ``maxs`` faces): the boxes in the
+    order of that face's coordinate, and the sorted coordinates."""
+    out = []
+    for k in range(3):
+        for faces in (mins, maxs):
+            order = np.argsort(faces[:, k], kind="stable")
+            out.append((order, faces[order, k]))
+    return out
+
+
 def _in_face_candidates(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
-                        maxs: np.ndarray) -> np.ndarray:
+                        maxs: np.ndarray, orders: list | None = None) -> np.ndarray:
     """Whether each segment lies in a face plane of a box whose closure it meets (then it
-    may run along a seam without entering any open box)."""
+    may run along a seam without entering any open box). ``orders``: the field's
+    :func:`_face_orders`, if already sorted."""
     m = p.shape[0]
     out = np.zeros(m, dtype=bool)
     d = q - p
+    orders = _face_orders(mins, maxs) if orders is None else orders
     for k in range(3):
         cand = np.nonzero(d[:, k] == 0)[0]
         if not cand.size:
             continue
-        for faces in (mins, maxs):
-            order = np.argsort(faces[:, k], kind="stable")
-            coord = faces[order, k]
+        for order, coord in orders[2 * k:2 * k + 2]:
             c = p[cand, k]
             owner, pos = expand_ranges(np.searchsorted(coord, c, side="left"),
                                         np.searchsorted(coord, c, side="right"))
@@ -322,6 +334,11 @@ def runs_in_union_interior(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
         # only the pairs whose bounding boxes meet can meet
         s, b = np.nonzero(np.all((lo_seg[sl, None, :] <= maxs[None])
                                  & (hi_seg[sl, None, :] >= mins[None]), axis=2))
+        if seams_only:       # meeting two boxes needs two overlapping bounding boxes
+            two = np.bincount(s, minlength=sl.stop - sl.start)[s] >= 2
+            s, b = s[two], b[two]
+            if not s.size:
+                continue
         s = s + a
         t0, t1 = closed_clip(p[s], d[s], mins[b], maxs[b])
         meet = t0 <= t1
@@ -329,6 +346,8 @@ def runs_in_union_interior(p: np.ndarray, q: np.ndarray, mins: np.ndarray,
         box_parts.append(b[meet])
         t0_parts.append(t0[meet])
         t1_parts.append(t1[meet])
+    if not seg_parts:
+        return out
     seg, box = np.concatenate(seg_parts), np.concatenate(box_parts)
     t0, t1 = np.concatenate(t0_parts), np.concatenate(t1_parts)
     if seams_only and seg.size:
@@ -381,11 +400,15 @@ class FaceSeams:
 
     mins: np.ndarray
     maxs: np.ndarray
+    orders: list = dc_field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "orders", _face_orders(self.mins, self.maxs))
 
     def blocked(self, p: np.ndarray, q: np.ndarray, tol: float) -> np.ndarray:
         """Whether each segment runs along a seam for a length above ``tol``."""
         out = np.zeros(p.shape[0], dtype=bool)
-        flat = np.nonzero(_in_face_candidates(p, q, self.mins, self.maxs))[0]
+        flat = np.nonzero(_in_face_candidates(p, q, self.mins, self.maxs, self.orders))[0]
         if flat.size:
             out[flat] = runs_in_union_interior(p[flat], q[flat], self.mins, self.maxs, tol,
                                                seams_only=True)
