@@ -20,7 +20,8 @@ opposite corners. Per size, in the same run:
 
 A second table: the tall pillar of ``tests/test_slide3d.py``, whose exact length is known
 (unfold the pillar's face), at the default spacing with and without the slide and at
-spacing 0.1 without it.
+spacing 0.1 without it, over at least 50 runs (a plan takes some 8 ms: five runs left
+the ratio to the noise).
 
 Times are wall clock (median and p99 of ``--runs``) with the median CPU time, which other
 load on a shared machine disturbs less.
@@ -173,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in args.sizes:
         rows.append(run_size(n, args.runs, timed))
         print(f"  {n} boxes (3D): done", file=sys.stderr, flush=True)
-    pillar = pillar_rows(max(args.runs, 5), timed)
+    pillar = pillar_rows(max(args.runs, 50), timed)   # 8 ms a plan: 50 cost little
     if args.json:
         print(json.dumps({"machine": machine(), "rows": rows, "pillar": pillar}, indent=1))
     else:

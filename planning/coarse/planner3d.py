@@ -96,11 +96,16 @@ def _bends_on_edges(path: list[int], nodes: Nodes3D) -> int:
 
 
 def _straight(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
-    u, v = b - a, c - b
-    nu, nv = float(np.linalg.norm(u)), float(np.linalg.norm(v))
+    """Whether the route goes straight on at ``b`` (plain floats: three components, where
+    numpy's norm and cross cost more than the arithmetic)."""
+    ux, uy, uz = (b - a).tolist()
+    vx, vy, vz = (c - b).tolist()
+    nu, nv = math.sqrt(ux * ux + uy * uy + uz * uz), math.sqrt(vx * vx + vy * vy + vz * vz)
     if nu == 0 or nv == 0:
         return True
-    return bool(np.linalg.norm(np.cross(u, v)) <= 1e-12 * nu * nv and np.dot(u, v) > 0)
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    return (math.sqrt(cx * cx + cy * cy + cz * cz) <= 1e-12 * nu * nv
+            and ux * vx + uy * vy + uz * vz > 0)
 
 
 def merge_straight(waypoints: np.ndarray) -> np.ndarray:
