@@ -43,6 +43,7 @@ def rig(cfg):
         options.setdefault("timeout_s", 0.2)
         options.setdefault("heartbeat_timeout_s", 0.6)
         options.setdefault("module_watchdog_ms", 400)
+        options.setdefault("max_age_s", 0.4)   # a stalled encoder thread: not a stale link
         drv = CANopenDriver(cfg, interface="virtual", channel=ch, channels=channels, **options)
         made.append((sim, drv))
         return sim, drv
