@@ -1,9 +1,17 @@
-"""What every benchmark prints about the machine it ran on."""
+"""What every benchmark prints about the machine it ran on, and the one set-up every
+benchmark shares with the ``shovel`` command: imported before numpy (``import _machine``
+sorts first among the third-party imports), it keeps the BLAS libraries to one thread, as
+the command does (:func:`shovel.daemon.realtime.single_threaded_math`), so a benchmark
+measures what the daemon runs."""
 
 from __future__ import annotations
 
 import platform
 from pathlib import Path
+
+from shovel.daemon.realtime import single_threaded_math
+
+single_threaded_math()
 
 
 def cpu_model() -> str:

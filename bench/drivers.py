@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from _machine import cpu_model  # bench/_machine.py, beside this file
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
@@ -202,7 +202,7 @@ def main() -> int:
     drv_o, raw_o = bench_canopen(cfg, a.cycles)
     rows.append(("canopen (virtual bus, SYNC + 3 TPDO + RPDO)", stats(drv_o), None))
     rows.append(("  peer: bare python-can, same frames", stats(raw_o), None))
-    machine = f"{os.cpu_count()} x {cpu_model()}, Python {platform.python_version()}"
+    machine = f"{os.cpu_count()} x {_machine.cpu_model()}, Python {platform.python_version()}"
     if a.json:
         print(json.dumps({"machine": machine, "serial_rate": rate.to_json(),
                           "serial_measured_transactions_per_s": serial_drv.measured_tps,

@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 
+import _machine  # noqa: F401  bench/_machine.py: before numpy (one BLAS thread)
 import numpy as np
 
 from shovel.daemon.bus import open_session

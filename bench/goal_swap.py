@@ -21,6 +21,7 @@ import threading
 import time
 from pathlib import Path
 
+import _machine  # noqa: F401  bench/_machine.py: before numpy (one BLAS thread)
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))

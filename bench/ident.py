@@ -31,8 +31,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 import numpy as np
-from _machine import cpu_model  # bench/_machine.py, beside this file
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
@@ -155,7 +155,7 @@ def main() -> None:
         rows.append(wall_clock(cfg, replace(short, rate=rate), "shoulder", drv,
                                "can + board sim", sim))
     rows.append(analysis(cfg, rec))
-    machine = {"cpu": cpu_model(), "nproc": os.cpu_count(),
+    machine = {"cpu": _machine.cpu_model(), "nproc": os.cpu_count(),
                "python": platform.python_version(), "load": os.getloadavg()[0],
                "realtime": rt}
     if args.json:

@@ -15,6 +15,12 @@ it) that subscribes to every topic and decodes every message; "off" is ``--foxgl
 
 Targets at 0.03 s: lateness p99 < 1 ms, compute p99 < 3 ms, zero overruns.
 
+"Daemon CPU" is the daemon process's user + system time over the condition's goals, per
+second (its threads; not the planner process). The daemon keeps numpy's and scipy's BLAS
+to one thread (``single_threaded_math``, daemon/realtime.py) unless the environment says
+otherwise, so the way before that is ``OPENBLAS_NUM_THREADS=2 OMP_NUM_THREADS=2
+python bench/loop.py``.
+
     python bench/loop.py                 # 5 min per condition
     python bench/loop.py --seconds 60    # shorter
 """
@@ -32,8 +38,8 @@ import threading
 import time
 from pathlib import Path
 
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 import numpy as np
-from _machine import cpu_model  # bench/_machine.py, beside this file
 
 from shovel.config.rig import default_config_path, load_config
 from shovel.daemon.logger import read_log
@@ -133,6 +139,12 @@ def client_counts(proc: subprocess.Popen) -> dict:
     return last[-1].get("got", {}) if last else {}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (its threads, not its children)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int | None,
                   tmp: Path, foxglove: bool = False) -> dict:
     cfg_path = bench_config(tmp, loop_cpu)
@@ -148,8 +160,10 @@ def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int 
         client = foxglove_client(f"ws://{d.foxglove}", seconds + 2) if foxglove else None
         try:
             driver = GoalDriver(d, goal_points(cfg), time.monotonic() + seconds)
+            cpu0, wall0 = cpu_seconds(d.proc.pid), time.monotonic()
             driver.start()
             driver.join(seconds + 30)
+            cpu_share = (cpu_seconds(d.proc.pid) - cpu0) / (time.monotonic() - wall0)
         finally:
             d.terminate()
         received = client_counts(client) if client is not None else {}
@@ -190,7 +204,7 @@ def run_condition(name: str, seconds: float, hog_cpu: int | None, loop_cpu: int 
             "overruns": timing[-1]["overruns"] if timing else None,
             "missed": timing[-1]["missed"] if timing else None,
             "goals": (driver.accepted, driver.arrived, driver.rejected), "peer": peer,
-            "received": sum(received.values()),
+            "received": sum(received.values()), "cpu": cpu_share,
             "realtime": rt.split("real-time: ", 1)[-1]}
 
 
@@ -230,7 +244,7 @@ def main() -> int:
     args = ap.parse_args()
     ncpu = os.cpu_count() or 1
     hog_cpu = (args.loop_cpu + 1) % ncpu if ncpu > 1 else 0
-    print(f"machine: {ncpu} CPUs, {cpu_model()}; Python {platform.python_version()}; "
+    print(f"machine: {ncpu} CPUs, {_machine.cpu_model()}; Python {platform.python_version()}; "
           f"{args.seconds:g} s per condition; loop thread on CPU {args.loop_cpu}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="shovel-bench-") as tmp:
@@ -246,15 +260,15 @@ def main() -> int:
     print()
     print("| condition | cycles | lateness p50 / p99 / max (ms) | compute p50 / p99 / max (ms) "
           "| solve p50 / p99 / max (ms) | publish p99 (ms) | overruns | missed | goals "
-          "accepted / arrived | Foxglove messages received "
+          "accepted / arrived | daemon CPU (s per s) | Foxglove messages received "
           "| peer: bare sleep loop lateness p50 / p99 / max (ms) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         f = "{:.3f} / {:.3f} / {:.3f}"
         print(f"| {r['name']} | {r['cycles']} | {f.format(*r['lateness'])} | "
               f"{f.format(*r['compute'])} | {f.format(*r['solve'])} | {r['publish'][1]:.3f} | "
               f"{r['overruns']} | {r['missed']} | {r['goals'][0]} / {r['goals'][1]} | "
-              f"{r['received'] if 'Foxglove on' in r['name'] else '-'} | "
+              f"{r['cpu']:.2f} | {r['received'] if 'Foxglove on' in r['name'] else '-'} | "
               f"{f.format(*r['peer'])} |")
     ok = all(r["lateness"][1] < 1.0 and r["compute"][1] < 3.0 and r["overruns"] == 0
              for r in rows)

@@ -28,8 +28,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 import numpy as np
-from _machine import cpu_model  # bench/_machine.py, beside this file
 
 from shovel.planning.coarse.field import Field
 from shovel.planning.coarse.planner import plan
@@ -132,7 +132,7 @@ def summary(samples: list[float]) -> dict:
 
 
 def machine() -> str:
-    cpu = cpu_model()
+    cpu = _machine.cpu_model()
     try:
         import numba
 

@@ -34,6 +34,7 @@ import json
 import math
 import sys
 
+import _machine  # noqa: F401  bench/_machine.py: before numpy (one BLAS thread)
 import numpy as np
 
 from shovel.planning.coarse.field import Field

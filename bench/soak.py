@@ -41,8 +41,8 @@ import threading
 import time
 from pathlib import Path
 
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 import numpy as np
-from _machine import cpu_model  # bench/_machine.py, beside this file
 from loop import HOG, bench_config, pct  # bench/loop.py, beside this file
 
 from shovel.config.rig import load_config
@@ -579,8 +579,8 @@ def print_fanout(r: dict) -> None:
 
 
 def pressure(args: argparse.Namespace) -> int:
-    machine = f"{os.cpu_count()} CPUs, {cpu_model()}; Python {platform.python_version()}; " \
-              f"load {os.getloadavg()[0]:.2f} at the start"
+    machine = f"{os.cpu_count()} CPUs, {_machine.cpu_model()}; " \
+              f"Python {platform.python_version()}; load {os.getloadavg()[0]:.2f} at the start"
     with tempfile.TemporaryDirectory(prefix="shovel-soak-") as tmp:
         if args.scenario == "flood":
             r = flood(args.seconds, args.rate, args.kill, args.hog, Path(tmp))   # hog: as soak
@@ -627,7 +627,8 @@ def main() -> int:
         with tempfile.TemporaryDirectory(prefix="shovel-soak-") as tmp:
             r = soak(args.minutes, args.hog, args.seed, args.memory_every, args.goal_timeout,
                      Path(tmp))
-    r["machine"] = f"{os.cpu_count()} CPUs, {cpu_model()}; Python {platform.python_version()}"
+    r["machine"] = (f"{os.cpu_count()} CPUs, {_machine.cpu_model()}; "
+                    f"Python {platform.python_version()}")
     if args.json:
         print(json.dumps(r))
         return 0

@@ -6,6 +6,9 @@ to every wake-up). Each is tried; whatever the kernel refuses is reported in one
 at start-up and the daemon runs on without it. ``sched_setscheduler``/``sched_setaffinity``
 with pid 0 act on the calling thread only, so the daemon calls this from the loop thread
 after its helper threads are started (they keep the normal policy).
+
+Before any of that, :func:`single_threaded_math`, which the ``shovel`` command calls first
+of all: numpy's and scipy's BLAS in one thread each.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import os
 from dataclasses import dataclass, field
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+#: the thread-pool sizes of the BLAS and OpenMP libraries numpy and scipy may load
+MATH_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _PR_SET_TIMERSLACK = 29
 
 
@@ -33,6 +38,29 @@ class RealtimeReport:
             return "real-time: " + (", ".join(self.applied) or "not requested")
         return ("real-time: running without " + "; ".join(self.refused)
                 + (" (have: " + ", ".join(self.applied) + ")" if self.applied else ""))
+
+
+def single_threaded_math(environ: os._Environ | dict[str, str] = os.environ) -> list[str]:
+    """One thread for the BLAS libraries, unless the environment already says how many;
+    returns the variables set. Must run before numpy is imported: the libraries read
+    these once, when they load (the ``shovel`` command calls it before anything else).
+
+    Every matrix here is small (the QP's at most a few hundred rows), so a BLAS call
+    never gains from a second thread, but numpy's and scipy's OpenBLAS each start a
+    worker per extra core, hand it the larger products, and the worker then spins
+    while calls keep coming. On the 2-core machine of the README, ``shovel study all
+    --quick`` took 8.8–10.2 s with two-thread pools and 6.2–6.4 s with one, and in
+    ``bench/mpc.py``'s back-to-back loop PIQP's solve lost 4–5 ms ticks to the spinner.
+    The daemon's loop, which sleeps between cycles, measured the same either way
+    (docs/daemon.md); under ``SCHED_FIFO`` it would otherwise have a worker of normal
+    priority to wait on.
+    """
+    set_here = []
+    for name in MATH_THREAD_VARIABLES:
+        if name not in environ:
+            environ[name] = "1"
+            set_here.append(name)
+    return set_here
 
 
 def _libc():

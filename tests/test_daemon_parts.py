@@ -322,3 +322,49 @@ def test_lifecycle_stop_in_fault_latches_through_the_reset():
     assert lc.mode is Mode.STOPPED and not lc.outputs_enabled
     assert lc.goal_verdict().error == "stopped"
     assert lc.command(0.6, "arm").accepted and lc.mode is Mode.IDLE
+
+
+# --- one BLAS thread (daemon/realtime.py, single_threaded_math) -------------------------
+
+THREADS_AFTER = """
+import os, sys
+{before}
+import numpy as np, scipy.linalg
+a = np.random.default_rng(0).random((400, 400))
+scipy.linalg.lu_factor(a @ a)        # products large enough for OpenBLAS to hand out
+print(len(os.listdir("/proc/self/task")))
+"""
+
+
+def _threads_after(before: str, **env: str) -> int:
+    import subprocess
+    import sys
+
+    clean = {k: v for k, v in os.environ.items()
+             if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", THREADS_AFTER.format(before=before)],
+                         env={**clean, **env}, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return int(out.stdout.split()[-1])
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task") or (os.cpu_count() or 1) < 2,
+                    reason="counts the threads in /proc; one core has no BLAS workers")
+def test_the_shovel_command_keeps_numpy_and_scipy_to_one_thread():
+    """The worker threads of the BLAS pools spin beside the loop (realtime.py's docstring);
+    a ``shovel`` command (here ``plan``, through the command's own entry) runs without."""
+    command = "from shovel.daemon.cli import main; main(['plan', 'narrow-passage', '--json'])"
+    assert _threads_after("") > 1             # the default: a worker per extra core
+    assert _threads_after(command) == 1
+    # a count the user set is theirs
+    assert _threads_after(command, OPENBLAS_NUM_THREADS="2") > 1
+
+
+def test_single_threaded_math_sets_only_what_is_unset():
+    from shovel.daemon.realtime import MATH_THREAD_VARIABLES, single_threaded_math
+
+    env = {"OPENBLAS_NUM_THREADS": "4"}
+    assert single_threaded_math(env) == [v for v in MATH_THREAD_VARIABLES
+                                         if v != "OPENBLAS_NUM_THREADS"]
+    assert env["OPENBLAS_NUM_THREADS"] == "4" and env["OMP_NUM_THREADS"] == "1"
+    assert single_threaded_math(env) == []

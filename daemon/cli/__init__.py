@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from shovel.daemon.realtime import single_threaded_math
+
+    single_threaded_math()      # first: before any command imports numpy
     from shovel.config.errors import ShovelError
 
     parser = build_parser()
