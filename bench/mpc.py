@@ -27,8 +27,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import _machine  # bench/_machine.py, beside this file: before numpy (one BLAS thread)
 import numpy as np
-from _machine import cpu_model  # bench/_machine.py, beside this file
 
 
 def objective(q: dict, x: np.ndarray) -> float:
@@ -79,7 +79,13 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     from scipy.optimize import linprog
 
     closed_loop(horizon, cost, 30, form)         # warm-up (imports, first set-ups, caches)
-    ctl, piqp_ms, step_ms = closed_loop(horizon, cost, steps, form)
+    iterations: list[int] = []
+
+    def count(ctl, st):      # after the timed step: PIQP's own count of its iterations
+        if not st.fallback:
+            iterations.append(int(ctl.mpc.solver.result.info.iter))
+
+    ctl, piqp_ms, step_ms = closed_loop(horizon, cost, steps, form, count)
     osqp_ms, highs_ms = [], []
     gap_osqp, gap_highs, du_osqp, du_highs = [], [], [], []
     peer = {"solver": None, "pattern": None}
@@ -139,7 +145,9 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
 
     return {"Np": horizon, "cost": cost, "form": ctl.mpc.form, "vars": ctl.mpc.n,
             "rows": ctl.mpc.m + getattr(ctl.mpc, "p", 0),
-            "piqp": stats(piqp_ms), "step": stats(step_ms), "osqp": stats(osqp_ms),
+            "piqp": stats(piqp_ms), "step": stats(step_ms),
+            "iterations": float(np.median(iterations)) if iterations else np.nan,
+            "osqp": stats(osqp_ms),
             "highs": stats(highs_ms),
             "gap_osqp": max(gap_osqp, default=np.nan), "gap_highs": max(gap_highs,
                                                                         default=np.nan),
@@ -155,14 +163,15 @@ def main() -> None:
     ap.add_argument("--forms", default="dense,sparse")
     ap.add_argument("--no-peers", action="store_true", help="PIQP only")
     args = ap.parse_args()
-    print(f"# machine: {cpu_model()}, {os.cpu_count()} cores, Python "
+    print(f"# machine: {_machine.cpu_model()}, {os.cpu_count()} cores, Python "
           f"{platform.python_version()}; {args.steps} closed-loop steps per row; load "
           f"average {os.getloadavg()[0]:.1f}")
-    print("| cost | Np=Nc | form | vars x rows | PIQP solve median / p99 (ms) | controller "
+    print("| cost | Np=Nc | form | vars x rows | PIQP solve median / p99 (ms) | PIQP "
+          "iterations (median), ms each | controller "
           "step median / p99 (ms) | step / solve (median) | OSQP median / p99 (ms) | "
           "HiGHS median / p99 (ms) | max rel. objective gap OSQP / HiGHS | "
           "max input diff OSQP / HiGHS |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = {}
     from shovel.planning.control.mpc import SPARSE_FROM_HORIZON
 
@@ -177,7 +186,8 @@ def main() -> None:
                 auto = "sparse" if h >= SPARSE_FROM_HORIZON[cost] else "dense"
                 mark = " (auto)" if form == auto else ""
                 print(f"| {cost} | {h} | {form}{mark} | {r['vars']} x {r['rows']} | "
-                      f"{r['piqp'][0]:.3f} / {r['piqp'][1]:.3f} | {r['step'][0]:.3f} / "
+                      f"{r['piqp'][0]:.3f} / {r['piqp'][1]:.3f} | {r['iterations']:.0f}, "
+                      f"{r['piqp'][0] / r['iterations']:.4f} | {r['step'][0]:.3f} / "
                       f"{r['step'][1]:.3f} | {r['step'][0] / r['piqp'][0]:.2f}x | "
                       f"{r['osqp'][0]:.3f} / {r['osqp'][1]:.3f} | {hi} | "
                       f"{r['gap_osqp']:.1e} / {gh} | {r['du_osqp']:.1e} / {dh} |", flush=True)
