@@ -31,7 +31,12 @@ from __future__ import annotations
 import pytest
 
 from shovel.config.rig import RigConfig, load_config
-from shovel.planning.control.models import AxisModel, load_models
+from shovel.daemon.realtime import single_threaded_math
+
+# before numpy loads (models.py imports it): the tests' closed loops run with one BLAS
+# thread, as the shovel command's do (docs/daemon.md, "One BLAS thread")
+single_threaded_math()
+from shovel.planning.control.models import AxisModel, load_models  # noqa: E402
 
 
 @pytest.fixture(scope="module")
