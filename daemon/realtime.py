@@ -18,9 +18,9 @@ import os
 from dataclasses import dataclass, field
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_TIMERSLACK = 29
 #: the thread-pool sizes of the BLAS and OpenMP libraries numpy and scipy may load
 MATH_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-_PR_SET_TIMERSLACK = 29
 
 
 @dataclass
