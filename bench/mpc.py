@@ -81,9 +81,9 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     closed_loop(horizon, cost, 30, form)         # warm-up (imports, first set-ups, caches)
     iterations: list[int] = []
 
-    def count(ctl, st):      # after the timed step: PIQP's own count of its iterations
+    def count(ctl, st):      # after the timed step: PIQP's own count, in the step's result
         if not st.fallback:
-            iterations.append(int(ctl.mpc.solver.result.info.iter))
+            iterations.append(st.iterations)
 
     ctl, piqp_ms, step_ms = closed_loop(horizon, cost, steps, form, count)
     osqp_ms, highs_ms = [], []

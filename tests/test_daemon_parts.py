@@ -340,8 +340,9 @@ def _threads_after(before: str, **env: str) -> int:
     import subprocess
     import sys
 
-    clean = {k: v for k, v in os.environ.items()
-             if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    from shovel.daemon.realtime import MATH_THREAD_VARIABLES
+
+    clean = {k: v for k, v in os.environ.items() if k not in MATH_THREAD_VARIABLES}
     out = subprocess.run([sys.executable, "-c", THREADS_AFTER.format(before=before)],
                          env={**clean, **env}, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
