@@ -609,7 +609,8 @@ class MPCConfig:
     """l2 (quadratic) | l1 (the report's ``min W . |R - Y|``); l2"""
     form: str = setting("auto", choice, options=("auto", "dense", "sparse"))
     """the QP's form (docs/mpc.md): ``dense`` (states eliminated, PIQP's dense solver),
-    ``sparse`` (states kept as variables, PIQP's sparse solver: grows linearly in Np),
+    ``sparse`` (predicted outputs kept as variables, PIQP's sparse solver: grows
+    linearly in Np),
     ``auto``: dense below ``SPARSE_FROM_HORIZON`` predicted steps (planning/control/mpc.py,
     measured by bench/mpc.py), sparse from there; auto"""
     reduction: int | str | Mapping[str, int | str] = setting(2, _reduction)

@@ -547,76 +547,95 @@ class PlaneMPC:
         return (free + self._Gblk @ uf).reshape(self.d, self.Np).T
 
 
-def _integrator_direction(A: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """A state direction ``e`` with ``A e = e`` and ``C e = 1``: moving the whole
-    prediction by ``p e`` moves every output by ``p`` and keeps the model's equations.
-    Zero if the model has no integrator."""
-    _, sv, vt = np.linalg.svd(A - np.eye(A.shape[0]))
-    e = vt[-1]
-    e_out = float(C @ e)
-    if sv[-1] <= 1e-9 * max(1.0, sv[0]) and abs(e_out) > 1e-12:
-        return e / e_out
-    return np.zeros(A.shape[0])
-
-
-def _without_disturbance(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray) -> tuple:
-    """``(A, B, C, b_d, c_d)``: the augmented model with its disturbance state (constant
-    over the horizon, :mod:`.estimator`) taken out as a known input, so the multistage QP
-    carries ``nz - 1`` states a step: ``x+ = A x + B u + b_d d``, ``y = C x + c_d d``.
-    A model whose last state is not such a constant keeps every state (``b_d = 0``)."""
-    Az, Bz, Cz = (np.asarray(m, dtype=float) for m in (Az, Bz, Cz))
+def _without_disturbance(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray) -> np.ndarray:
+    """The model's own dynamics: ``Az`` with the disturbance state (constant over the
+    horizon, :mod:`.estimator`, kept last) taken out, so its characteristic polynomial
+    is the one the inputs see. A model whose last state is not such a constant keeps
+    every state (its polynomial is then one order longer: still exact, one more band)."""
+    Az, Bz = np.asarray(Az, dtype=float), np.asarray(Bz, dtype=float)
     n = Az.shape[0]
     last = np.zeros(n)
     last[-1] = 1.0
     if n > 1 and np.array_equal(Az[-1], last) and Bz[-1, 0] == 0.0:
-        return Az[:-1, :-1], Bz[:-1, :], Cz[:, :-1], Az[:-1, -1].copy(), float(Cz[0, -1])
-    return Az, Bz, Cz, np.zeros(n), 0.0
+        return Az[:-1, :-1]
+    return Az
+
+
+def output_recursion(A: np.ndarray, Gamma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(E, EG)``: banded rows that tie a model's predicted outputs to its inputs.
+
+    With ``alpha`` the characteristic polynomial of ``A`` (order ``n``), Cayley-Hamilton
+    gives, for every initial state, ``sum_i alpha_i y_(j-i) = sum_m beta_m u_(j-m)`` for
+    ``j > n``: the outputs' difference equation (the model's transfer function). ``E``
+    (Np, Np) has identity rows for ``y_1 .. y_n`` and these recursions after them, so
+    ``E Y = E F z + (E Gamma) U`` with ``E Gamma`` (``EG``) banded: ``n`` inputs a row
+    (the prediction ``Y = F z + Gamma U`` of :func:`prediction_matrices`, move blocking
+    included). The entries ``E Gamma`` has outside that band are rounding (``1e-15`` of
+    the row) and are dropped."""
+    Np, Nc = Gamma.shape
+    n = A.shape[0]
+    alpha = np.real(np.poly(A))                                   # [1, a_1 .. a_n]
+    E = np.eye(Np)
+    for i in range(1, n + 1):
+        j = np.arange(n, Np)
+        E[j, j - i] = alpha[i]
+    EG = E @ Gamma
+    band = np.zeros((Np, Nc), dtype=bool)                        # y_(j+1) from u_0 .. u_j
+    for j in range(Np):
+        k = np.arange(0 if j < n else j + 1 - n, j + 1)
+        band[j, np.minimum(k, Nc - 1)] = True
+    EG[~band] = 0.0
+    return E, EG
 
 
 class SparsePlaneMPC(PlaneMPC):
-    """The same QP in multistage form: the states are variables, PIQP's sparse solver (§5).
+    """The same QP in multistage form: the predicted outputs are variables, PIQP's sparse
+    solver (§5).
 
-    The decision vector is the dense form's followed by the predicted augmented states::
+    The decision vector is the dense form's followed by the predicted outputs, relative
+    to the current output of each axis (so the QP's numbers are the horizon's travel,
+    not the position)::
 
-        v = [ U | s | t | e | g | Z ]     Z = z_a,1 .. z_a,Np per axis
+        v = [ U | s | t | e | g | Y ]     Y = y_a,1 .. y_a,Np - y_a,0 per axis
 
-    with the model as equality rows ``z_a,j+1 = Az z_a,j + Bz u_a,j`` (``b`` holds
-    ``Az z_a,0`` and is updated every step), the outputs ``y_a,j = Cz z_a,j`` in the cost
-    and in the corridor rows. Every matrix is banded in ``j``: the KKT system grows
-    linearly in ``Np`` where the condensed one grows as ``Np^3``. Same costs, same
-    constraints, same slack blocking as :class:`PlaneMPC`, so the optimum is the same
-    (the tests compare the two). The matrices are built once per shape, in compressed
-    columns; a new corridor rewrites only the values of its rows (same pattern: zero
-    normal components are stored), every step updates ``c``, ``b``, ``h_l``, ``h_u``.
+    with the model as its difference equation in equality rows (:func:`output_recursion`:
+    ``E_a Y_a - (E_a Gamma_a) U_a = E_a (F_a z_a - y_a,0)``, ``b`` updated every step),
+    the outputs themselves in the cost and the corridor rows. Every matrix is banded in
+    ``j``: the KKT system grows linearly in ``Np`` where the condensed one grows as
+    ``Np^3``, and with one variable and one row per axis and step whatever the model's
+    order (the states as variables took two of each at order 2, 20-30 % more time per
+    solve at Np = 50, docs/mpc.md). Same costs, same constraints, same slack blocking as
+    :class:`PlaneMPC`, so the optimum is the same (the tests compare the two). The
+    matrices are built once per shape, in compressed columns; a new corridor rewrites
+    only the values of its rows (same pattern: zero normal components are stored),
+    every step updates ``c``, ``b``, ``h_l``, ``h_u``.
     """
 
     def _layout(self) -> None:
         super()._layout()
-        self.nz = [int(Az.shape[0]) for Az, _, _ in self._aug]
-        self.iZ = self.n
-        self.zoff = self.iZ + np.concatenate([[0], np.cumsum(np.array(self.nz) * self.Np)])
-        self.n = int(self.zoff[-1])
-        self.p = self.n - self.iZ                                      # equality rows
+        self.iY = self.n
+        self.n = self.iY + self.d * self.Np
+        self.p = self.d * self.Np                                     # equality rows
 
     def _predictions(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
                      ) -> None:
-        split = [_without_disturbance(*m) for m in augmented]
-        self._aug = [(A, B, C) for A, B, C, _, _ in split]
-        self._bd = [m[3] for m in split]
-        self._cd = np.array([m[4] for m in split])
-        self._has_d = [m[0].shape[0] < np.asarray(aug[0]).shape[0]
-                       for m, aug in zip(split, augmented, strict=True)]
         super()._predictions(augmented)
-        self._shift = [_integrator_direction(A, C[0]) for A, _, C in self._aug]
+        self._cz = [np.asarray(Cz, dtype=float)[0] for _, _, Cz in augmented]
+        rec = [output_recursion(_without_disturbance(Az, Bz, Cz), self.Gam[a])
+               for a, (Az, Bz, Cz) in enumerate(augmented)]
+        self._E = [r[0] for r in rec]
+        self._EG = [r[1] for r in rec]
         self._reach = [np.abs(G[self.w > 0]).sum(axis=1) for G in self.Gam]
 
-    def _zcols(self, a: int) -> np.ndarray:
-        """``(Np, nz_a)`` column of each state component of axis ``a`` at each step."""
-        return self.zoff[a] + np.arange(self.Np * self.nz[a]).reshape(self.Np, self.nz[a])
+    def _ycols(self, a: int) -> np.ndarray:
+        """``(Np,)`` the column of axis ``a``'s output at each predicted step."""
+        return self.iY + a * self.Np + np.arange(self.Np)
 
     def _constraint_rows(self) -> None:
         """``G`` (rate, corridor, l1 rows) and ``A`` (the model) as triplets, then in
         compressed columns with the corridor values' positions remembered."""
+        import scipy.sparse as sp
+
         d, Np, Nc, R = self.d, self.Np, self.Nc, self.R
         rows: list[np.ndarray] = []
         cols: list[np.ndarray] = []
@@ -635,13 +654,9 @@ class SparsePlaneMPC(PlaneMPC):
         jr = self.r_corr + np.arange(Np * R)
         put(jr, self.iS + np.repeat(self.block, R), -1.0)            # corridor slacks
         self._corr_at = sum(v.size for v in vals)
-        self._corr_nz = []
-        for a in range(d):                                          # corridor: n . Cz z
-            nzi = np.flatnonzero(self._aug[a][2][0])
-            self._corr_nz.append(nzi)
-            zc = self._zcols(a)[:, nzi]                               # (Np, k)
-            r = (self.r_corr + np.arange(Np)[:, None] * R + np.arange(R)[None, :])
-            put(r[:, :, None], zc[:, None, :], 0.0)
+        r = self.r_corr + np.arange(Np)[:, None] * R + np.arange(R)[None, :]   # (Np, R)
+        for a in range(d):                                          # corridor: n_a y_a
+            put(r, self._ycols(a)[:, None], 0.0)
         self._corr_n = sum(v.size for v in vals) - self._corr_at
         if self.l1:
             self._l1_rows(put)
@@ -652,50 +667,31 @@ class SparsePlaneMPC(PlaneMPC):
         where = np.empty_like(order)
         where[order] = np.arange(order.size)
         self._corr_pos = where[self._corr_at:self._corr_at + self._corr_n]
-        self._G_data = v[order]
-        self._G_indices = r[order].astype(np.int32)
-        self._G_indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=self.n))]
-                                        ).astype(np.int32)
-        self.G = self._csc_G()
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(c, minlength=self.n))])
+        self.G = sp.csc_matrix((v[order], r[order].astype(np.int32),
+                                indptr.astype(np.int32)), shape=(self.m, self.n))
         self._G_data = self.G.data          # the matrix's own values: set_corridor writes them
-        # the model: z_j - Az z_j-1 - Bz u_blk(j-1) = (Az z_0 for j = 1, else 0)
+        # the model: E_a Y_a - (E_a Gamma_a) U_a = b_a
         A = np.zeros((self.p, self.n))
-        blk = np.minimum(np.arange(Np), Nc - 1)
         for a in range(d):
-            Az, Bz, _ = self._aug[a]
-            nz, zc = self.nz[a], self._zcols(a)
-            r0 = self.zoff[a] - self.iZ
-            for j in range(Np):
-                rr = slice(r0 + j * nz, r0 + (j + 1) * nz)
-                A[rr, zc[j]] = np.eye(nz)
-                if j:
-                    A[rr, zc[j - 1]] = -Az
-                A[rr, a * Nc + blk[j]] = -Bz[:, 0]
-        import scipy.sparse as sp
-
+            rr = slice(a * Np, (a + 1) * Np)
+            A[rr, self._ycols(a)] = self._E[a]
+            A[rr, a * Nc:(a + 1) * Nc] = -self._EG[a]
         self.A = sp.csc_matrix(A)
         self.b = np.zeros(self.p)
         self.P = np.zeros((self.n, self.n))
         self.c0 = np.zeros(self.n)
 
-    def _csc_G(self):
-        import scipy.sparse as sp
-
-        return sp.csc_matrix((self._G_data, self._G_indices, self._G_indptr),
-                             shape=(self.m, self.n))
-
     def _l1_rows(self, put) -> None:
-        """``|.|`` by slacks as in the dense form, the tracking rows on the states."""
+        """``|.|`` by slacks as in the dense form, the tracking rows on the outputs."""
         d, Nc = self.d, self.Nc
         Kw = self.tracked.size
         r = self.r_abs
         kk = np.arange(Kw)
         for a in range(d):
-            Cz = self._aug[a][2][0] / self.sigma[a]
-            nzi = np.flatnonzero(Cz)
-            zc = self._zcols(a)[self.tracked][:, nzi]                       # (Kw, k)
+            yc = self._ycols(a)[self.tracked]
             for sign in (1.0, -1.0):
-                put((r + kk)[:, None], zc, sign * Cz[nzi][None, :])
+                put(r + kk, yc, sign / self.sigma[a])
                 put(r + kk, self.iT + a * Kw + kk, -1.0)
                 r += Kw
         ar = np.arange(Nc)
@@ -717,19 +713,15 @@ class SparsePlaneMPC(PlaneMPC):
             cols = slice(a * Nc, (a + 1) * Nc)
             P[cols, cols] = 2.0 * s.input_weight * np.diag(self.mult) \
                 + 2.0 * s.rate_weight * self.Dm.T @ self.Dm
-            Cz = self._aug[a][2][0]
-            CC = np.outer(Cz, Cz) / self.sigma[a] ** 2
-            zc = self._zcols(a)
-            for j in range(self.Np):
-                if self.w[j] > 0:
-                    P[np.ix_(zc[j], zc[j])] = 2.0 * self.w[j] * CC
+            yc = self._ycols(a)
+            P[yc, yc] = 2.0 * self.w / self.sigma[a] ** 2
         P[self.iS:self.iS + nS, self.iS:self.iS + nS] = 2.0 * s.slack_quadratic * np.eye(nS)
         self.c0[self.iS:self.iS + nS] = s.slack_weight
 
     def _bounds(self) -> None:
         super()._bounds()
-        self.x_l[self.iZ:] = -np.inf                                  # states are free
-        self.x_u[self.iT:self.iZ] = 1e3         # finite from the set-up: _abs_bounds
+        self.x_l[self.iY:] = -np.inf                                  # outputs are free
+        self.x_u[self.iT:self.iY] = 1e3         # finite from the set-up: _abs_bounds
 
     def _setup_piqp(self) -> None:
         """PIQP's sparse solver, set up once; ``update()`` with same-pattern data."""
@@ -761,50 +753,31 @@ class SparsePlaneMPC(PlaneMPC):
                 "b": self.b.copy()}
 
     def _step_products(self) -> None:
-        """This form's maps from ``z`` (and ``u_prev``): the constant output part
-        ``out = Mo z``, the model rows' right-hand side ``b = Mb z``, the cost
-        ``c = c0 + Mc [z | u_prev] + (refs at the state columns)``, each built once from
-        the model."""
+        """This form's maps from ``z`` (and ``u_prev``), each built once from the model:
+        the current outputs ``out = Mo z``, the model rows' right-hand side ``b = Mb z``,
+        the cost ``c = c0 + Mc [z | u_prev] + (refs at the output columns)``."""
         d, Np, Nc, nzp = self.d, self.Np, self.Nc, self.nz_plane
         s = self.settings
         Mo = np.zeros((d, nzp))
         Mb = np.zeros((self.p, nzp))
         Mc = np.zeros((self.n, nzp + d))
-        czi, cri, czc = [], [], []
-        r0 = 0
         for a in range(d):
-            A, _, C = self._aug[a]
-            Cz, nz, o, dist = C[0], self.nz[a], self._zsl[a].start, self._dist_at[a]
-            # the prediction relative to where the outputs are now (along the integrator):
-            # the QP's numbers stay the size of the horizon's travel, not of the position
-            p0 = Cz if self._shift[a].any() else np.zeros(nz)
-            Mo[a, o:o + nz] = p0
-            Mo[a, dist] += self._cd[a]
-            for j in range(Np):
-                Mb[r0 + j * nz:r0 + (j + 1) * nz, dist] = self._bd[a]
-            Mb[r0:r0 + nz, o:o + nz] += A @ (np.eye(nz) - np.outer(self._shift[a], p0))
-            r0 += nz * Np
+            o, dist = self._zsl[a], self._dist_at[a]
+            Mo[a, o] = self._cz[a]                       # y_a,0 = Cz z_a
+            Mb[a * Np:(a + 1) * Np, o] = self._E[a] @ (self.F[a] - self._cz[a][None, :])
             if not self.l1:
                 Mc[a * Nc:(a + 1) * Nc, dist] = 2.0 * s.input_weight * self.mult
                 Mc[a * Nc, nzp + a] = -2.0 * s.rate_weight
-                coef = (-2.0 * self.w / self.sigma[a] ** 2)[:, None] * Cz[None, :]   # (Np, nz)
-                zc = self._zcols(a)
-                Mc[zc.ravel(), :nzp] -= coef.ravel()[:, None] * Mo[a][None, :]
-                czi.append(zc.ravel())
-                cri.append(np.repeat(np.arange(Np) * d + a, nz))
-                czc.append(coef.ravel())
+                # 2 w_j (y_j - r_j) / sigma^2 with y_j = Y_j + y_0: the y_0 part here
+                Mc[self._ycols(a), :nzp] = (2.0 * self.w / self.sigma[a] ** 2)[:, None] \
+                    * Mo[a][None, :]
         self._Mo, self._Mb, self._Mc = Mo, Mb, Mc
         self._zu = np.empty(nzp + d)
         if not self.l1:
-            self._czi, self._cri = np.concatenate(czi), np.concatenate(cri)
-            self._czc = np.concatenate(czc)
-        # the predicted outputs: each axis's states at each step, gathered, times Cz
-        k = max(self.nz)
-        self._yi = np.zeros((d, Np, k), dtype=np.intp)
-        self._yc = np.zeros((d, k, 1))
-        for a in range(d):
-            self._yi[a, :, :self.nz[a]] = self._zcols(a)
-            self._yc[a, :self.nz[a], 0] = self._aug[a][2][0]
+            self._cyi = np.concatenate([self._ycols(a) for a in range(d)])
+            self._cri = np.concatenate([np.arange(Np) * d + a for a in range(d)])
+            self._cyc = np.concatenate([-2.0 * self.w / self.sigma[a] ** 2
+                                        for a in range(d)])
         if self.l1:     # the l1 slacks' bounds (_abs_bounds): what does not move, once
             ulim = np.maximum(np.abs(self.u_min), np.abs(self.u_max))
             Kw = self.tracked.size
@@ -822,7 +795,7 @@ class SparsePlaneMPC(PlaneMPC):
         hard-bounded, so ``|y_j - r_j|``, ``|u + d|`` and ``|du|`` are): they change
         nothing in the optimum but keep the interior point from starting the slacks of a
         tiny weight (W1's 1e-5) at 1e4 and crawling back (PIQP hit its iteration budget
-        on the free states' problem without them)."""
+        on the multistage problem without them)."""
         x_u = self.x_u
         free = self._Ft @ z
         x_u[self.iT:self.iT + self.nT] = \
@@ -832,12 +805,10 @@ class SparsePlaneMPC(PlaneMPC):
 
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
         """Install the corridor normals ``(Np, R, d)``: only the corridor rows' values of
-        ``G`` change (``n_jka Cz_a``); True if changed."""
+        ``G`` change (``n_jka`` on ``y_a,j``); True if changed."""
         if key is not None and key == self._corr_key:
             return False
-        vals = [(normals[:, :, a][:, :, None] * self._aug[a][2][0][self._corr_nz[a]]
-                 [None, None, :]).ravel() for a in range(self.d)]
-        self._G_data[self._corr_pos] = np.concatenate(vals)      # in G itself, in place
+        self._G_data[self._corr_pos] = normals.transpose(2, 0, 1).ravel()  # in G, in place
         self._normals = normals.copy()
         self._corr_key = key
         self._G_dirty = True
@@ -847,7 +818,7 @@ class SparsePlaneMPC(PlaneMPC):
               offsets: np.ndarray) -> MPCSolution:
         """As :meth:`PlaneMPC.solve`: the same arguments, the same solution."""
         t0 = time.perf_counter()
-        out = self._Mo @ z                               # constant part of every output
+        out = self._Mo @ z                               # the outputs now, y_a,0
         np.matmul(self._Mb, z, out=self.b)
         h_u, c = self.h_u, self._c
         if self.l1:
@@ -863,7 +834,7 @@ class SparsePlaneMPC(PlaneMPC):
             zu[self.nz_plane:] = u_prev
             np.matmul(self._Mc, zu, out=c)
             c += self.c0
-            c[self._czi] += self._czc * refs.ravel()[self._cri]
+            c[self._cyi] += self._cyc * refs.ravel()[self._cri]
         self._set_rate_bounds(u_prev)
         np.subtract(offsets.ravel(), (self._normals @ out).ravel(), out=self._hu_corr)
         vectors = dict(c=c, b=self.b, h_l=self.h_l, h_u=h_u)
@@ -879,12 +850,12 @@ class SparsePlaneMPC(PlaneMPC):
         return self._solution(status, out, t0, t1, t2)
 
     def _predicted(self, x: np.ndarray, uf: np.ndarray, out: np.ndarray) -> np.ndarray:
-        return (x[self._yi] @ self._yc)[:, :, 0].T + out     # (d, Np, k) @ (d, k, 1)
+        return x[self.iY:].reshape(self.d, self.Np).T + out
 
 
 #: per cost, from this many predicted steps ``form = "auto"`` takes the sparse form: where
 #: it was the faster in bench/mpc.py (the l1 LP's condensed rows are dense in U early)
-SPARSE_FROM_HORIZON = {"l2": 10, "l1": 4}
+SPARSE_FROM_HORIZON = {"l2": 7, "l1": 4}
 
 
 def plane_mpc(augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
