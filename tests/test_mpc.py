@@ -275,6 +275,40 @@ def test_sparse_and_dense_forms_agree(cfg, models, cost, horizon, control, reduc
     assert worst_du < 0.1
 
 
+@pytest.mark.parametrize("order, horizon, control", [(2, 12, 12), (4, 12, 5), (3, 3, 2)])
+def test_output_recursion_is_the_prediction_in_banded_rows(order, horizon, control):
+    """The multistage rows ``E Y - (E Gamma) U = E F z`` hold for the model's own
+    prediction from any state and inputs, ``E Gamma`` keeps ``order`` inputs a row, and
+    ``E`` is unit lower triangular (so the rows say exactly ``Y = F z + Gamma U``)."""
+    from shovel.planning.control.mpc import output_recursion, prediction_matrices
+
+    rng = np.random.default_rng(order)
+    poles = np.r_[1.0, rng.uniform(0.2, 0.95, order - 1)]          # an integrator + lags
+    T = rng.normal(size=(order, order))
+    A = T @ np.diag(poles) @ np.linalg.inv(T)
+    B, C = rng.normal(size=(order, 1)), rng.normal(size=(1, order))
+    F, Gam = prediction_matrices(A, B, C, horizon, control)
+    E, EG = output_recursion(A, Gam)
+    assert np.allclose(np.diag(E), 1.0) and np.allclose(np.triu(E, 1), 0.0)
+    assert np.all(np.count_nonzero(EG, axis=1) <= order)
+    for _ in range(5):
+        z, U = rng.normal(size=order), rng.normal(size=control)
+        Y = F @ z + Gam @ U
+        assert np.allclose(E @ Y - EG @ U, E @ F @ z, atol=1e-9 * max(1.0, np.abs(Y).max()))
+    assert np.abs(E @ Gam - EG).max() < 1e-9 * np.abs(E @ Gam).max()
+
+
+def test_sparse_form_has_one_variable_and_row_per_axis_and_step(cfg, models):
+    """The outputs, not the states, are the multistage form's variables: its size does
+    not grow with the model order."""
+    for reduction in (2, "none"):
+        dense = _controller(cfg, models, horizon=20, form="dense", reduction=reduction).mpc
+        sparse = _controller(cfg, models, horizon=20, form="sparse",
+                             reduction=reduction).mpc
+        assert sparse.n == dense.n + dense.d * 20 and sparse.p == dense.d * 20
+        assert sparse.A.shape == (dense.d * 20, sparse.n)
+
+
 def test_form_auto_by_horizon(cfg, models):
     from shovel.planning.control.mpc import SPARSE_FROM_HORIZON
 
