@@ -547,7 +547,7 @@ class PlaneMPC:
         return (free + self._Gblk @ uf).reshape(self.d, self.Np).T
 
 
-def _without_disturbance(Az: np.ndarray, Bz: np.ndarray, Cz: np.ndarray) -> np.ndarray:
+def _without_disturbance(Az: np.ndarray, Bz: np.ndarray) -> np.ndarray:
     """The model's own dynamics: ``Az`` with the disturbance state (constant over the
     horizon, :mod:`.estimator`, kept last) taken out, so its characteristic polynomial
     is the one the inputs see. A model whose last state is not such a constant keeps
@@ -570,8 +570,8 @@ def output_recursion(A: np.ndarray, Gamma: np.ndarray) -> tuple[np.ndarray, np.n
     (Np, Np) has identity rows for ``y_1 .. y_n`` and these recursions after them, so
     ``E Y = E F z + (E Gamma) U`` with ``E Gamma`` (``EG``) banded: ``n`` inputs a row
     (the prediction ``Y = F z + Gamma U`` of :func:`prediction_matrices`, move blocking
-    included). The entries ``E Gamma`` has outside that band are rounding (``1e-15`` of
-    the row) and are dropped."""
+    included). The entries ``E Gamma`` has outside that band are rounding and are
+    dropped."""
     Np, Nc = Gamma.shape
     n = A.shape[0]
     alpha = np.real(np.poly(A))                                   # [1, a_1 .. a_n]
@@ -603,8 +603,8 @@ class SparsePlaneMPC(PlaneMPC):
     the outputs themselves in the cost and the corridor rows. Every matrix is banded in
     ``j``: the KKT system grows linearly in ``Np`` where the condensed one grows as
     ``Np^3``, and with one variable and one row per axis and step whatever the model's
-    order (the states as variables took two of each at order 2, 20-30 % more time per
-    solve at Np = 50, docs/mpc.md). Same costs, same constraints, same slack blocking as
+    order (the states as variables took two of each at order 2, and 1.2-1.5x the time
+    per solve at Np = 50, docs/mpc.md). Same costs, same constraints, same slack blocking as
     :class:`PlaneMPC`, so the optimum is the same (the tests compare the two). The
     matrices are built once per shape, in compressed columns; a new corridor rewrites
     only the values of its rows (same pattern: zero normal components are stored),
@@ -621,8 +621,8 @@ class SparsePlaneMPC(PlaneMPC):
                      ) -> None:
         super()._predictions(augmented)
         self._cz = [np.asarray(Cz, dtype=float)[0] for _, _, Cz in augmented]
-        rec = [output_recursion(_without_disturbance(Az, Bz, Cz), self.Gam[a])
-               for a, (Az, Bz, Cz) in enumerate(augmented)]
+        rec = [output_recursion(_without_disturbance(Az, Bz), self.Gam[a])
+               for a, (Az, Bz, _) in enumerate(augmented)]
         self._E = [r[0] for r in rec]
         self._EG = [r[1] for r in rec]
         self._reach = [np.abs(G[self.w > 0]).sum(axis=1) for G in self.Gam]
