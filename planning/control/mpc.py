@@ -576,8 +576,8 @@ def output_recursion(A: np.ndarray, Gamma: np.ndarray) -> tuple[np.ndarray, np.n
     n = A.shape[0]
     alpha = np.real(np.poly(A))                                   # [1, a_1 .. a_n]
     E = np.eye(Np)
+    j = np.arange(n, Np)                                          # the recursion rows
     for i in range(1, n + 1):
-        j = np.arange(n, Np)
         E[j, j - i] = alpha[i]
     EG = E @ Gamma
     band = np.zeros((Np, Nc), dtype=bool)                        # y_(j+1) from u_0 .. u_j
