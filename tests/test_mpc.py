@@ -309,6 +309,105 @@ def test_sparse_form_has_one_variable_and_row_per_axis_and_step(cfg, models):
         assert sparse.A.shape == (dense.d * 20, sparse.n)
 
 
+# -- the walls: hard, widened only where the quickest stop leaves them ---------------------
+@pytest.mark.parametrize("form", ["dense", "sparse"])
+def test_quickest_stop_keeps_the_hard_constraints_and_ends_holding(cfg, models, form):
+    """The stop that makes the widened walls feasible: each input ramps at its rate limit
+    from the last input to the one that holds the model still (-d), inside the input
+    bounds, so it is a feasible point of every hard constraint."""
+    m = _controller(cfg, models, horizon=12, control_horizon=12, form=form).mpc
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        z = rng.normal(size=m.nz_plane)
+        z[m._dist_at] = rng.uniform(-1.5, 1.5, m.d)     # beyond the bounds too
+        u_prev = rng.uniform(m.u_min, m.u_max)
+        U = m._stop_inputs(z, u_prev).reshape(m.d, m.Nc)
+        du = np.diff(np.hstack([u_prev[:, None], U]), axis=1)
+        assert np.all(np.abs(du) <= m.rate_max[:, None] + 1e-12)
+        assert np.all(U >= m.u_min[:, None] - 1e-12) and np.all(U <= m.u_max[:, None] + 1e-12)
+        hold = np.clip(-z[m._dist_at], m.u_min, m.u_max)
+        steps = np.ceil(np.abs(u_prev - hold) / m.rate_max)
+        done = steps <= m.Nc
+        np.testing.assert_allclose(U[done, -1], hold[done], atol=1e-12)
+        # monotone: never past the holding input, never back
+        assert np.all(np.diff(np.hstack([u_prev[:, None], U]), axis=1)
+                      * np.sign(hold - u_prev)[:, None] >= -1e-12)
+
+
+@pytest.mark.parametrize("form", ["dense", "sparse"])
+def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
+    m = _controller(cfg, models, horizon=12, control_horizon=12, form=form).mpc
+    rng = np.random.default_rng(3)
+    nW = m.d * m.Np
+    widened_some = 0
+    for _ in range(200):
+        z = rng.normal(size=m.nz_plane)
+        u_prev = rng.uniform(m.u_min, m.u_max)
+        stop = m._Gblk @ m._stop_inputs(z, u_prev)
+        # walls around the stop: some crossed by it, some not
+        hi = stop + rng.uniform(-2.0, 2.0, nW)
+        lo = np.minimum(stop - rng.uniform(-2.0, 2.0, nW), hi - 0.1)
+        hl, hu = m._wall_bounds(lo, hi, z, u_prev)
+        assert np.all(hl <= stop + 1e-12) and np.all(stop <= hu + 1e-12)     # feasible
+        inside_hi, inside_lo = stop <= hi, stop >= lo
+        np.testing.assert_array_equal(hu[inside_hi], hi[inside_hi])          # unchanged
+        np.testing.assert_array_equal(hl[inside_lo], lo[inside_lo])
+        np.testing.assert_allclose(hu[~inside_hi], stop[~inside_hi])         # just enough
+        np.testing.assert_allclose(hl[~inside_lo], stop[~inside_lo])
+        assert m._widened == pytest.approx(max(0.0, (stop - hi).max(), (lo - stop).max()))
+        widened_some += m._widened > 0
+    assert widened_some > 50
+    # walls no input can reach: returned as they are, nothing widened
+    far = m._any_reach + 1.0
+    hl, hu = m._wall_bounds(-far, far, np.zeros(m.nz_plane), m.u_max.copy())
+    assert hl is not None and np.array_equal(hu, far) and m._widened == 0.0
+
+
+@pytest.mark.parametrize("form", ["dense", "sparse"])
+def test_start_outside_the_walls_goes_back_never_further_out(cfg, models, form):
+    """Parked 2 units beyond the field's bound (a wall), at rest: the hard walls are
+    widened to where a stop leaves the plane, so every QP is solved (no fallback), the
+    step reports the widening as its slack, the first input heads back, the plane never
+    goes further out and ends inside."""
+    fld = parse_field({"bounds": [-10, 30, 10, 130],
+                       "obstacles": [{"min": [5, 90], "max": [7, 100]}]})
+    route = np.array([[-8.0, 92.0], [-8.0, 110.0]])
+    ctl = _controller(cfg, models, form=form, horizon=12, control_horizon=12)
+    x0 = -12.0
+    init = {"shoulder": cfg.axes["shoulder"].to_counts(x0),
+            "z": cfg.axes["z"].to_counts(92.0), "elbow": 0.0}
+    plant = LoopbackPlant(models, 0.001, init)
+    ctl.reset(plant.counts())
+    ctl.set_route(route, fld)
+    wall = -10.0 + ctl.backoff[0]
+    xs, first = [], None
+    for _ in range(150):
+        st = ctl.step(plant.counts())
+        first = first or st
+        assert st.status == "solved" and not st.fallback
+        assert st.predicted[:, 0].min() >= min(x0, st.plane[0]) - 1e-6
+        plant.step(st.inputs, ctl.dt)
+        xs.append(cfg.axes["shoulder"].to_units(plant.output()["shoulder"]))
+    assert first.slack_active and first.slack == pytest.approx(wall - x0, abs=0.05)
+    assert first.inputs["shoulder"] > 0
+    assert min(xs) >= x0 - 2 * ctl.upc["shoulder"]
+    assert st.plane[0] >= wall - ctl.tolerance[0] and not st.slack_active
+
+
+def test_corridor_padding_rows_are_inert(cfg, models):
+    """Fewer obstacles near a leg than rows: the padding rows lie a travel's width past
+    the first wall, so no point inside the walls comes near them (a copy of the wall
+    would spend the obstacles' shared slack whenever the MPC widens that wall)."""
+    mins, maxs = np.array([[1.0, 1.0]]), np.array([[2.0, 2.0]])
+    walls = np.array([[-5.0, -4.0], [5.0, 6.0]])
+    wp = np.array([[0.0, 0.0], [3.0, 0.0]])
+    corr = route_corridors(wp, mins, maxs, walls, rows=3, backoff=0.1)
+    pad = corr.obstacle[0] == -1
+    assert pad[:3].tolist() == [False, True, True]
+    np.testing.assert_array_equal(corr.normals[0, :3][pad[:3]], [[1.0, 0.0]] * 2)
+    np.testing.assert_allclose(corr.offsets[0, :3][pad[:3]], 5.0 - 0.1 + 10.0)
+
+
 def test_form_auto_by_horizon(cfg, models):
     from shovel.planning.control.mpc import SPARSE_FROM_HORIZON
 

@@ -13,9 +13,11 @@ as that direction allows.
 
 Each corridor has a fixed number of rows (``rows`` obstacles nearest the leg within
 ``reach``, padded with inactive rows ``0 . y <= inf``) plus ``2 d`` rows for the walls
-(the field's bounds intersected with the axis end-stops), so the QP's shape never changes;
-padding rows repeat a wall row (a duplicate constraint is harmless to PIQP, an empty row
-with an infinite bound is not).
+(the field's bounds intersected with the axis end-stops; the MPC keeps them hard), so the
+QP's shape never changes; a padding row is the first wall moved out by the travel's
+width, a row no motion reaches (an empty row with an infinite bound is not harmless to
+PIQP, and a copy of the wall itself would spend the obstacles' shared slack wherever the
+MPC has to widen that wall).
 
 ``backoff`` tightens every row by the support of a box of half-widths ``backoff``
 (``sum_i |a_i| backoff_i``): the controller sizes it to half the distance covered in one
@@ -38,8 +40,8 @@ from shovel.config.errors import InvalidConfig
 class Corridors:
     """Half-plane sets for every leg of a route: ``normals[l] @ y <= offsets[l]``.
 
-    ``normals`` is ``(L, R, d)``, ``offsets`` ``(L, R)``; padded rows repeat a wall row
-    (``+inf`` offsets only where there are no walls);
+    ``normals`` is ``(L, R, d)``, ``offsets`` ``(L, R)``; padded rows are the first wall
+    moved out by the travel's width (``+inf`` offsets only where there are no walls);
     ``obstacle`` ``(L, R)`` holds the obstacle index of each row (-1 for walls and padding).
     """
 
@@ -166,10 +168,12 @@ def route_corridors(waypoints: np.ndarray, mins: np.ndarray, maxs: np.ndarray,
         tight[-1] = np.minimum(offsets[-1], np.maximum(tight[-1], goal_side))
     tight = np.where(np.isfinite(offsets), tight, np.inf)
     if walls is not None and np.isfinite(tight[0, rows]):
-        # pad with copies of a wall row: an inactive all-zero row with an infinite bound
-        # is dropped by PIQP with a warning and a huge finite bound stalls interior-point
-        # solvers, while a duplicate of a real constraint costs nothing
+        # pad with the first wall moved out by the travel's width: an all-zero row with an
+        # infinite bound is dropped by PIQP with a warning and a huge finite bound stalls
+        # interior-point solvers; a row of the travel's own scale that no motion reaches
+        # is inert
         pad = ~np.isfinite(tight[:, :rows])
+        span = max(float(hi[0] - lo[0]), 1.0)
         normals[:, :rows][pad] = normals[0, rows]
-        tight[:, :rows][pad] = tight[:, rows][np.nonzero(pad)[0]]
+        tight[:, :rows][pad] = tight[:, rows][np.nonzero(pad)[0]] + span
     return Corridors(normals, tight, obstacle)

@@ -29,10 +29,20 @@ The input weight acts on ``u + d``, the input that holds the model still given t
 estimated disturbance, so weighting it does not cost offset (§ estimator).
 
 Constraints: input bounds (variable bounds, hard), input-rate bounds (hard, double-sided
-rows), and per predicted step ``j`` the corridor rows ``a_jk . y_j - s_j <= b_jk`` (soft:
-obstacles, field bounds and axis end-stops), so the problem is always feasible. There are
-``rows_per_step`` of them (``R``): the ``[mpc] corridor_rows`` obstacle half-planes in use
-plus two walls per axis; ``R`` fixes the shape of the problem.
+rows), per predicted step ``j`` the obstacle rows ``a_jk . y_j - s_j <= b_jk`` (soft),
+and the walls, the field's bounds inside the axes' end-stops, ``lo_aj <= y_aj <= hi_aj``:
+hard, one double-sided row per axis and step here (bounds on the predicted outputs in
+:class:`SparsePlaneMPC`). A wall is widened only where the model's quickest stop from
+now would leave it (:meth:`PlaneMPC._wall_bounds`): that stop is then a feasible point,
+so the problem is always feasible, and no prediction is let further out than stopping
+would take it. The corridor gives ``rows_per_step`` rows a step (``R``): the
+``[mpc] corridor_rows`` obstacle half-planes in use, then the two walls per axis
+(``+e_a`` rows, then ``-e_a`` rows, :func:`~.corridor.route_corridors`); ``R`` fixes
+the shape of the problem.
+
+Why the walls are hard: as soft rows they shared the obstacle rows' slack (an overshoot
+past a wall loosened every obstacle row of its block), and as rows they were half of
+the multistage problem's inequality rows (PIQP's time goes to those, docs/mpc.md).
 
 What is fixed and what is updated: ``P``, the rate rows of ``G`` and the variable bounds
 are built once per problem shape; every step updates ``c``, ``h_l``, ``h_u``; the corridor
@@ -139,7 +149,7 @@ class MPCSolution:
     sequence: np.ndarray         # (Nc, d) the free inputs
     status: str                  # "solved" or PIQP's status name on failure
     ok: bool
-    slack: float                 # largest soft-constraint violation (plane units)
+    slack: float                 # largest obstacle-row slack or wall widening (plane units)
     iterations: int
     solve_ms: float              # PIQP solve() alone
     update_ms: float             # building the vectors and update()
@@ -178,7 +188,8 @@ class PlaneMPC:
         weights, cost, input, rate and slack weights, PIQP's iteration budget.
     rows_per_step
         Corridor rows of the QP per predicted step: the ``[mpc] corridor_rows`` obstacle
-        half-planes in use plus the walls (two per axis). Fixes the shape of ``G``.
+        half-planes in use plus the walls (two per axis, last: ``+e_a`` then ``-e_a``).
+        Fixes the shape of ``G``.
     sigma
         ``(d,)`` distance per step at maximum velocity per axis (error normalization).
     u_min, u_max, rate_max
@@ -193,6 +204,10 @@ class PlaneMPC:
         self.d = len(augmented)
         self.Np, self.Nc = settings.horizon, settings.control_horizon
         self.R = rows_per_step
+        self.Rc = rows_per_step - 2 * len(augmented)      # obstacle rows (soft) per step
+        if self.Rc < 0:
+            raise ValueError(f"rows_per_step {rows_per_step} < the {2 * len(augmented)} "
+                             f"walls")
         self.l1 = settings.cost == "l1"
         self.sigma = np.asarray(sigma, dtype=float)
         self.u_min, self.u_max = np.asarray(u_min, float), np.asarray(u_max, float)
@@ -223,7 +238,8 @@ class PlaneMPC:
 
     def _layout(self) -> None:
         """Where everything sits: the decision vector ``v = [U | s | t | e | g]`` (module
-        docstring) and the rows of ``G``: rate (d Nc) | corridor (Np R) | l1 abs rows."""
+        docstring) and the rows of ``G``: rate (d Nc) | obstacles (Np Rc) | walls (d Np,
+        by axis) | l1 abs rows."""
         d, Np, Nc = self.d, self.Np, self.Nc
         # soft-constraint slacks: one per predicted step up to SLACK_BLOCKS, beyond that
         # one per block of consecutive steps (keeps the dense problem small for long Np)
@@ -241,18 +257,26 @@ class PlaneMPC:
         self.n = self.iG + nG
         self.r_rate = 0
         self.r_corr = d * Nc
-        self.r_abs = self.r_corr + Np * self.R
+        self.r_wall = self.r_corr + Np * self.Rc
+        self.r_abs = self.r_wall + self._wall_rows()
         self.m = self.r_abs + (2 * (nT + nE + nG) if self.l1 else 0)
 
+    def _wall_rows(self) -> int:
+        """Rows of ``G`` for the walls: one double-sided row per axis and step."""
+        return self.d * self.Np
+
     def _constraint_rows(self) -> None:
-        """The fixed part of ``G``: the input-rate rows and the corridor rows' slack column
-        (their input part is :meth:`set_corridor`'s)."""
+        """The fixed part of ``G``: the input-rate rows, the obstacle rows' slack column
+        (their input part is :meth:`set_corridor`'s) and the walls' rows
+        (``Gamma_a[j] U_a``)."""
         G = np.zeros((self.m, self.n))
-        Nc, R = self.Nc, self.R
+        Nc, Np, Rc = self.Nc, self.Np, self.Rc
         for a in range(self.d):
             G[a * Nc:(a + 1) * Nc, a * Nc:(a + 1) * Nc] = self.Dm
-        for j in range(self.Np):
-            G[self.r_corr + j * R: self.r_corr + (j + 1) * R, self.iS + self.block[j]] = -1.0
+            G[self.r_wall + a * Np:self.r_wall + (a + 1) * Np, a * Nc:(a + 1) * Nc] = \
+                self.Gam[a]
+        for j in range(Np):
+            G[self.r_corr + j * Rc: self.r_corr + (j + 1) * Rc, self.iS + self.block[j]] = -1.0
         self.G = G
         self.P = np.zeros((self.n, self.n))
         self.c0 = np.zeros(self.n)
@@ -312,9 +336,13 @@ class PlaneMPC:
         self.x_l[:self.nU] = np.repeat(self.u_min, self.Nc)
         self.x_u[:self.nU] = np.repeat(self.u_max, self.Nc)
         self.h_u[self.r_corr:self.r_abs] = 1e6
+        self.h_l[self.r_wall:self.r_abs] = -1e6
         self._corr_key: tuple | None = None
         self._G_dirty = False
-        self._normals = np.zeros((self.Np, self.R, self.d))
+        self._normals = np.zeros((self.Np, self.Rc, self.d))
+        eye = np.eye(self.d)
+        self._wall_normals = np.broadcast_to(np.vstack([eye, -eye]),
+                                             (self.Np, 2 * self.d, self.d))
 
     def _setup_piqp(self) -> None:
         """PIQP's dense solver, set up once with these arrays; every step ``update()``s the
@@ -341,6 +369,14 @@ class PlaneMPC:
                 "x_l": self.x_l.copy(), "x_u": self.x_u.copy()}
 
     # -- per-step data -------------------------------------------------------------------
+    def _obstacle_normals(self, normals: np.ndarray) -> np.ndarray:
+        """The obstacle rows of a corridor's normals ``(Np, R, d)``; the rest must be the
+        walls (``ValueError`` otherwise: their bounds are computed, not read from ``G``)."""
+        if not np.array_equal(normals[:, self.Rc:], self._wall_normals):
+            raise ValueError("corridor: the last 2 d rows of every step must be the walls "
+                             "(+e_a, then -e_a)")
+        return normals[:, :self.Rc]
+
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
         """Install the corridor normals ``(Np, R, d)`` (rows of ``G``); True if changed.
 
@@ -349,9 +385,11 @@ class PlaneMPC:
         """
         if key is not None and key == self._corr_key:
             return False
-        Np, R = self.Np, self.R
-        rows = np.einsum("jka,ajc->jkac", normals, self.Gam).reshape(Np * R, self.d * self.Nc)
-        self.G[self.r_corr:self.r_abs, :self.d * self.Nc] = rows
+        normals = self._obstacle_normals(normals)
+        Np, Rc = self.Np, self.Rc
+        rows = np.einsum("jka,ajc->jkac", normals, self.Gam).reshape(Np * Rc,
+                                                                     self.d * self.Nc)
+        self.G[self.r_corr:self.r_wall, :self.d * self.Nc] = rows
         self._corridor_free_part(normals)
         self._corr_key = key
         self._G_dirty = True
@@ -361,8 +399,41 @@ class PlaneMPC:
         """``a_jk . (free response at j)`` as rows on ``z`` of the step's one product."""
         Fr = self._Fblk.reshape(self.d, self.Np, self.nz_plane)
         self._Theta[self._at_corr, :self.nz_plane] = \
-            np.einsum("jka,ajc->jkc", normals, Fr).reshape(-1, self.nz_plane)
+            -np.einsum("jka,ajc->jkc", normals, Fr).reshape(-1, self.nz_plane)
         self._normals = normals.copy()
+
+    def _stop_inputs(self, z: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """``(d Nc,)`` by axis: the model's quickest stop from now, each input ramped at
+        its rate limit from ``u_prev`` to the one that holds the model still (``-d``, the
+        disturbance estimate, inside the input bounds). It keeps every hard constraint
+        (input bounds, rates), so bounds that contain its prediction are feasible."""
+        # ufuncs into buffers, no np.clip/np.repeat: this runs every step (at Np = 5 the
+        # step's Python time is as long as PIQP's solve, docs/mpc.md)
+        hold = np.minimum(np.maximum(np.negative(z[self._dist_at]), self.u_min), self.u_max)
+        ramp = self._ramp                                    # (d, Nc)
+        ramp[:] = (u_prev - hold)[:, None]
+        np.subtract(ramp, np.minimum(np.maximum(ramp, self._k_rate_lo), self._k_rate),
+                    out=ramp)
+        ramp += hold[:, None]
+        return self._ramp_flat
+
+    def _wall_bounds(self, lo: np.ndarray, hi: np.ndarray, z: np.ndarray,
+                     u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds ``lo <= Gamma U <= hi`` (``(d Np,)`` by axis: the walls less the free
+        response) widened only where the quickest stop (:meth:`_stop_inputs`) would leave
+        them; the largest widening, in plane units, goes to the step's reported slack.
+        Where no input inside its bounds reaches a wall (``_any_reach``, the common case)
+        nothing is computed."""
+        nW = self.d * self.Np
+        reach = self._any_reach[:nW]
+        if np.minimum.reduce(hi - reach) >= 0.0 and np.minimum.reduce(-reach - lo) >= 0.0:
+            self._widened = 0.0
+            return lo, hi
+        stop = self._Gblk @ self._stop_inputs(z, u_prev)
+        hu, hl = np.maximum(hi, stop), np.minimum(lo, stop)
+        self._widened = max(float(np.maximum.reduce(hu - hi)),
+                            float(np.maximum.reduce(lo - hl)))
+        return hl, hu
 
     def _per_step_data(self) -> None:
         """Index arrays and matrices that let :meth:`solve` update every vector with a few
@@ -392,8 +463,16 @@ class PlaneMPC:
         for a in range(d):
             G[a * Np:(a + 1) * Np, a * Nc:(a + 1) * Nc] = self.Gam[a]
         self._Gblk = G
+        # |Gamma U| at most, any U inside the input bounds, by axis
+        ulim = np.repeat(np.maximum(np.abs(self.u_min), np.abs(self.u_max)), Nc)
+        self._any_reach = np.abs(G) @ ulim
         self._c = self.c0.copy()
-        self._hu_corr = self.h_u[self.r_corr:self.r_abs]            # a view: the corridor
+        self._hu_corr = self.h_u[self.r_corr:self.r_wall]           # a view: the obstacles
+        self._k_rate = np.arange(1, Nc + 1)[None, :] * self.rate_max[:, None]   # (d, Nc)
+        self._k_rate_lo = -self._k_rate
+        self._ramp_flat = np.zeros(d * Nc)
+        self._ramp = self._ramp_flat.reshape(d, Nc)
+        self._widened = 0.0
         if self.l1:
             Kw, r = self.tracked.size, self.r_abs
             tp, ep, gp = [], [], []
@@ -434,7 +513,10 @@ class PlaneMPC:
         Hu = np.zeros((nU, d))
         Hu[self._first, np.arange(d)] = -2.0 * s.rate_weight
         H = np.hstack([Hz, Hr, Hu])
-        self._theta = np.empty(self.nz_plane + Np * d + d)
+        nz, R = self.nz_plane, self.R
+        at_off = nz + Np * d + d
+        self._theta = np.empty(at_off + Np * R)                 # [z | refs | u_prev | offsets]
+        self._at_off = slice(at_off, None)
         if self.l1:
             rows = np.concatenate([a * Np + self.tracked for a in range(d)])
             # the tracking errors at the weighted steps, by axis (its rows replace H's)
@@ -443,14 +525,25 @@ class PlaneMPC:
                                             for j in self.tracked]]
                            / sig[rows, None], np.zeros((rows.size, d))])
         # every product of the step at once, Θ θ: the cost's c_U (l1: the tracking
-        # errors), the corridor rows' free part a_jk . F_j z (set_corridor writes it), the
-        # outputs' free response F z (for the predictions), by rows
-        nH, nC = H.shape[0], Np * self.R
-        self._Theta = np.zeros((nH + nC + d * Np, self._theta.size))
-        self._Theta[:nH] = H
-        self._Theta[nH + nC:, :self.nz_plane] = Fb
+        # errors), the obstacle rows' bounds b_jk - a_jk . F_j z (set_corridor writes the
+        # z part), the walls' hi - F z and lo - F z (by axis), the free response F z (for
+        # the predictions), by rows
+        nH, nC, nW, Rc = H.shape[0], Np * self.Rc, d * Np, self.Rc
+        Th = np.zeros((nH + nC + 3 * nW, self._theta.size))
+        Th[:nH, :H.shape[1]] = H
+        j, k = np.divmod(np.arange(nC), Rc) if Rc else (np.zeros(0, int),) * 2
+        Th[nH + np.arange(nC), at_off + j * R + k] = 1.0
+        ja = np.arange(nW)
+        a, j = np.divmod(ja, Np)
+        Th[nH + nC + ja, at_off + j * R + Rc + a] = 1.0             # +e_a row: hi
+        Th[nH + nC + nW + ja, at_off + j * R + Rc + d + a] = -1.0   # -e_a row: -lo
+        Th[nH + nC:nH + nC + 2 * nW, :nz] = -np.vstack([Fb, Fb])
+        Th[nH + nC + 2 * nW:, :nz] = Fb
+        self._Theta = Th
         self._at_corr = slice(nH, nH + nC)
-        self._at_free = slice(nH + nC, None)
+        self._at_hi = slice(nH + nC, nH + nC + nW)
+        self._at_lo = slice(nH + nC + nW, nH + nC + 2 * nW)
+        self._at_free = slice(nH + nC + 2 * nW, None)
         self._nH = nH
 
     def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
@@ -482,8 +575,9 @@ class PlaneMPC:
         th = self._theta
         nz = self.nz_plane
         th[:nz] = z
-        th[nz:-self.d] = refs.ravel()
-        th[-self.d:] = u_prev
+        th[nz:self._at_off.start - self.d] = refs.ravel()
+        th[self._at_off.start - self.d:self._at_off.start] = u_prev
+        th[self._at_off] = offsets.ravel()
         h_u = self.h_u
         c = self._c
         prod = self._Theta @ th
@@ -495,7 +589,10 @@ class PlaneMPC:
         else:
             c[:self._nH] = prod[:self._nH]
         self._set_rate_bounds(u_prev)
-        np.subtract(offsets.ravel(), prod[self._at_corr], out=self._hu_corr)
+        self._hu_corr[:] = prod[self._at_corr]
+        self.h_l[self.r_wall:self.r_abs], self.h_u[self.r_wall:self.r_abs] = \
+            self._wall_bounds(prod[self._at_lo], prod[self._at_hi], z, u_prev)
+        free = prod[self._at_free]
         if self._G_dirty:
             self._update_with_G(c=c, h_l=self.h_l, h_u=h_u)
         else:
@@ -503,7 +600,7 @@ class PlaneMPC:
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
-        return self._solution(status, prod[self._at_free], t0, t1, t2)
+        return self._solution(status, free, t0, t1, t2)
 
     def _update_with_G(self, **vectors: np.ndarray) -> None:
         """PIQP's ``update()`` with a new corridor's ``G`` and this step's vectors. PIQP's
@@ -529,7 +626,7 @@ class PlaneMPC:
         if ok:
             uf = np.minimum(np.maximum(x[:self.nU], self._u_lo), self._u_hi)
             pred = self._predicted(x, uf, free)
-            slack = max(x[self.iS:self.iS + self._slacks_used].tolist())
+            slack = max(x[self.iS:self.iS + self._slacks_used].tolist() + [self._widened])
             U = uf.reshape(self.d, self.Nc).T
             slack = slack if slack > 0.0 else 0.0
             state = "solved"
@@ -600,7 +697,11 @@ class SparsePlaneMPC(PlaneMPC):
 
     with the model as its difference equation in equality rows (:func:`output_recursion`:
     ``E_a Y_a - (E_a Gamma_a) U_a = E_a (F_a z_a - y_a,0)``, ``b`` updated every step),
-    the outputs themselves in the cost and the corridor rows. Every matrix is banded in
+    the outputs themselves in the cost and the obstacle rows, and the walls as bounds on
+    the outputs (a row of ``G`` costs PIQP more than a bound). Where no input inside the
+    input bounds can reach a wall the bound is the reach itself plus a step: PIQP needs a
+    finite bound there, free outputs of zero weight made some QPs take 46 iterations
+    instead of 11. Every matrix is banded in
     ``j``: the KKT system grows linearly in ``Np`` where the condensed one grows as
     ``Np^3``, and with one variable and one row per axis and step whatever the model's
     order (the states as variables took two of each at order 2, and 1.2-1.5x the time
@@ -608,8 +709,11 @@ class SparsePlaneMPC(PlaneMPC):
     :class:`PlaneMPC`, so the optimum is the same (the tests compare the two). The
     matrices are built once per shape, in compressed columns; a new corridor rewrites
     only the values of its rows (same pattern: zero normal components are stored),
-    every step updates ``c``, ``b``, ``h_l``, ``h_u``.
+    every step updates ``c``, ``b``, ``h_l``, ``h_u``, ``x_l``, ``x_u``.
     """
+
+    def _wall_rows(self) -> int:
+        return 0                                 # the walls are the outputs' bounds
 
     def _layout(self) -> None:
         super()._layout()
@@ -632,11 +736,11 @@ class SparsePlaneMPC(PlaneMPC):
         return self.iY + a * self.Np + np.arange(self.Np)
 
     def _constraint_rows(self) -> None:
-        """``G`` (rate, corridor, l1 rows) and ``A`` (the model) as triplets, then in
+        """``G`` (rate, obstacle, l1 rows) and ``A`` (the model) as triplets, then in
         compressed columns with the corridor values' positions remembered."""
         import scipy.sparse as sp
 
-        d, Np, Nc, R = self.d, self.Np, self.Nc, self.R
+        d, Np, Nc, R = self.d, self.Np, self.Nc, self.Rc
         rows: list[np.ndarray] = []
         cols: list[np.ndarray] = []
         vals: list[np.ndarray] = []
@@ -771,7 +875,20 @@ class SparsePlaneMPC(PlaneMPC):
                 # 2 w_j (y_j - r_j) / sigma^2 with y_j = Y_j + y_0: the y_0 part here
                 Mc[self._ycols(a), :nzp] = (2.0 * self.w / self.sigma[a] ** 2)[:, None] \
                     * Mo[a][None, :]
-        self._Mo, self._Mb, self._Mc = Mo, Mb, Mc
+        self._Mo, self._Mc = Mo, Mc
+        # one product a step: the model rows' b, the free response F z (the walls) and
+        # the outputs' free part Y_free = F z - y_0 (the bounds' shift)
+        self._Mstep = np.vstack([Mb, self._Fblk, self._Fblk - np.repeat(Mo, Np, axis=0)])
+        # Gamma U over every input inside the input bounds and a step beyond (sigma: a
+        # step's travel at full speed)
+        up = [np.full(Nc, v) for v in self.u_max]
+        dn = [np.full(Nc, v) for v in self.u_min]
+        hi = np.concatenate([np.maximum(G, 0) @ up[a] + np.minimum(G, 0) @ dn[a]
+                             for a, G in enumerate(self.Gam)])
+        lo = np.concatenate([np.maximum(G, 0) @ dn[a] + np.minimum(G, 0) @ up[a]
+                             for a, G in enumerate(self.Gam)])
+        step = np.repeat(self.sigma, Np)
+        self._reach_hi, self._reach_lo = hi + step, lo - step
         self._zu = np.empty(nzp + d)
         if not self.l1:
             self._cyi = np.concatenate([self._ycols(a) for a in range(d)])
@@ -804,10 +921,11 @@ class SparsePlaneMPC(PlaneMPC):
         x_u[self.iG + self._first] = self._ulim1 + np.abs(u_prev)
 
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
-        """Install the corridor normals ``(Np, R, d)``: only the corridor rows' values of
+        """Install the corridor normals ``(Np, R, d)``: only the obstacle rows' values of
         ``G`` change (``n_jka`` on ``y_a,j``); True if changed."""
         if key is not None and key == self._corr_key:
             return False
+        normals = self._obstacle_normals(normals)
         self._G_data[self._corr_pos] = normals.transpose(2, 0, 1).ravel()  # in G, in place
         self._normals = normals.copy()
         self._corr_key = key
@@ -819,7 +937,8 @@ class SparsePlaneMPC(PlaneMPC):
         """As :meth:`PlaneMPC.solve`: the same arguments, the same solution."""
         t0 = time.perf_counter()
         out = self._Mo @ z                               # the outputs now, y_a,0
-        np.matmul(self._Mb, z, out=self.b)
+        bf = self._Mstep @ z                             # the model rows' b; F z; Y_free
+        self.b[:] = bf[:self.p]
         h_u, c = self.h_u, self._c
         if self.l1:
             dist = z[self._dist_at]
@@ -836,10 +955,10 @@ class SparsePlaneMPC(PlaneMPC):
             c += self.c0
             c[self._cyi] += self._cyc * refs.ravel()[self._cri]
         self._set_rate_bounds(u_prev)
-        np.subtract(offsets.ravel(), (self._normals @ out).ravel(), out=self._hu_corr)
-        vectors = dict(c=c, b=self.b, h_l=self.h_l, h_u=h_u)
-        if self.l1:
-            vectors["x_u"] = self.x_u
+        np.subtract(offsets[:, :self.Rc].ravel(), (self._normals @ out).ravel(),
+                    out=self._hu_corr)
+        self._output_bounds(offsets, bf, z, u_prev)
+        vectors = dict(c=c, b=self.b, h_l=self.h_l, h_u=h_u, x_l=self.x_l, x_u=self.x_u)
         if self._G_dirty:
             self._update_with_G(**vectors)
         else:
@@ -848,6 +967,21 @@ class SparsePlaneMPC(PlaneMPC):
         status = self.solver.solve()
         t2 = time.perf_counter()
         return self._solution(status, out, t0, t1, t2)
+
+    def _output_bounds(self, offsets: np.ndarray, bf: np.ndarray, z: np.ndarray,
+                       u_prev: np.ndarray) -> None:
+        """The walls as bounds on ``Y = (F z - y_0) + Gamma U`` (:meth:`_wall_bounds`'s on
+        ``Gamma U``, shifted by the free part), no wider than where ``Gamma U`` can reach
+        with the inputs inside their bounds, plus a step: a bound that never
+        binds (``_reach_lo`` .. ``_reach_hi``). ``bf`` is this step's ``_Mstep z``."""
+        d, p, Rc = self.d, self.p, self.Rc
+        nW = d * self.Np
+        free, shift = bf[p:p + nW], bf[p + nW:]
+        walls = offsets[:, Rc:].T                                    # (2 d, Np)
+        hl, hu = self._wall_bounds(np.negative(walls[d:].ravel()) - free,
+                                   walls[:d].ravel() - free, z, u_prev)
+        np.add(np.minimum(hu, self._reach_hi), shift, out=self.x_u[self.iY:])
+        np.add(np.maximum(hl, self._reach_lo), shift, out=self.x_l[self.iY:])
 
     def _predicted(self, x: np.ndarray, uf: np.ndarray, out: np.ndarray) -> np.ndarray:
         return x[self.iY:].reshape(self.d, self.Np).T + out
