@@ -96,6 +96,8 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             return
         q = ctl.mpc.qp_data()
         x_piqp = np.asarray(ctl.mpc.solver.result.x).copy()
+        u_piqp = ctl.mpc.dense_point(x_piqp)[:nU]     # the inputs (the l1 multistage LP
+        # holds the parts of u + d)
         f_piqp = objective(q, x_piqp)
         n = q["c"].size
         Aeq, beq = q.get("A", np.zeros((0, n))), q.get("b", np.zeros(0))
@@ -119,7 +121,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
         osqp_ms.append(1e3 * (time.perf_counter() - t0))
         if r.x is not None and np.all(np.isfinite(r.x)):
             gap_osqp.append(abs(objective(q, r.x) - f_piqp) / max(1.0, abs(f_piqp)))
-            du_osqp.append(float(np.max(np.abs(r.x[:nU] - x_piqp[:nU]))))
+            du_osqp.append(float(np.max(np.abs(ctl.mpc.dense_point(r.x)[:nU] - u_piqp))))
         if cost == "l1":
             one_sided = np.isneginf(q["h_l"])
             A_ub = np.vstack([q["G"][one_sided], q["G"][~one_sided], -q["G"][~one_sided]])
@@ -133,7 +135,8 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             highs_ms.append(1e3 * (time.perf_counter() - t0))
             if lp.status == 0:
                 gap_highs.append(abs(lp.fun - f_piqp) / max(1.0, abs(f_piqp)))
-                du_highs.append(float(np.max(np.abs(lp.x[:nU] - x_piqp[:nU]))))
+                du_highs.append(float(np.max(np.abs(ctl.mpc.dense_point(lp.x)[:nU]
+                                                    - u_piqp))))
 
     if with_peers:
         closed_loop(horizon, cost, steps, form, peers)

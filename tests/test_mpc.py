@@ -257,14 +257,19 @@ def test_sparse_and_dense_forms_agree(cfg, models, cost, horizon, control, reduc
         ctls["sparse"].u_prev = dict(ctls["dense"].u_prev)
         q = dense.qp_data()
         xd = np.asarray(dense.solver.result.x)
-        xs = np.asarray(sparse.solver.result.x)[:xd.size]
+        xs = sparse.dense_point(np.asarray(sparse.solver.result.x))
 
         def f(x, q=q):
             return 0.5 * x @ q["P"] @ x + q["c"] @ x
 
         scale = max(1.0, abs(f(xd)), float(np.abs(q["c"]).max()))
         worst_gap = max(worst_gap, abs(f(xs) - f(xd)) / scale)
+        if cost == "l1":   # the same LP: the sparse cost at its point is the dense cost at
+            # the point mapped (|du| = du+ + du-), to rounding
+            xr, cs = np.asarray(sparse.solver.result.x), sparse.qp_data()["c"]
+            assert cs @ xr == pytest.approx(q["c"] @ xs, rel=1e-12, abs=1e-9)
         assert np.all(q["G"] @ xs <= q["h_u"] + 1e-5) and np.all(xs >= q["x_l"] - 1e-6)
+        assert np.all(q["G"] @ xs >= q["h_l"] - 1e-5) and np.all(xs <= q["x_u"] + 1e-6)
         worst_du = max(worst_du, max(abs(st["dense"].inputs[a] - st["sparse"].inputs[a])
                                      for a in ctls["dense"].plane))
         # predictions apart by a fraction of a step's travel (a flat optimum's spread)

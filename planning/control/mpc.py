@@ -259,6 +259,7 @@ class PlaneMPC:
         self.r_corr = d * Nc
         self.r_wall = self.r_corr + Np * self.Rc
         self.r_abs = self.r_wall + self._wall_rows()
+        self.nGr = nG                     # |du| rows (pairs); SparsePlaneMPC's l1: none
         self.m = self.r_abs + (2 * (nT + nE + nG) if self.l1 else 0)
 
     def _wall_rows(self) -> int:
@@ -445,8 +446,9 @@ class PlaneMPC:
         self._first = np.arange(d) * Nc
         self._rate_lo = np.repeat(-self.rate_max, Nc)
         self._rate_hi = np.repeat(self.rate_max, Nc)
-        self.h_l[:nU], self.h_u[:nU] = self._rate_lo, self._rate_hi
-        self._rate_rows = (self.h_l[0:nU:Nc], self.h_u[0:nU:Nc])   # views: du_0 per axis
+        if self.r_corr:                   # the rate rows (SparsePlaneMPC's l1: bounds)
+            self.h_l[:nU], self.h_u[:nU] = self._rate_lo, self._rate_hi
+            self._rate_rows = (self.h_l[0:nU:Nc], self.h_u[0:nU:Nc])   # views: du_0/axis
         self._u_lo = np.repeat(self.u_min, Nc)
         self._u_hi = np.repeat(self.u_max, Nc)
         nzs = [f.shape[1] for f in self.F]
@@ -482,12 +484,12 @@ class PlaneMPC:
             for a in range(d):
                 ep.append(r + a * 2 * Nc + np.arange(Nc))
             r += 2 * Nc * d
-            for a in range(d):
+            for a in range(d if self.nGr else 0):
                 gp.append(r + a * 2 * Nc)
             self._tp = np.concatenate(tp)
             self._ep = np.concatenate(ep)
-            self._gp = np.array(gp)
-            self.h_u[self._gp[0]:] = 0.0
+            self._gp = np.array(gp, dtype=int)
+            self.h_u[r:] = 0.0
         self._step_products()
 
     def _step_products(self) -> None:
@@ -553,8 +555,9 @@ class PlaneMPC:
         dr = np.repeat(dist, Nc)
         h_u[self._ep] = -dr
         h_u[self._ep + Nc] = dr
-        h_u[self._gp] = u_prev
-        h_u[self._gp + Nc] = -u_prev
+        if self.nGr:
+            h_u[self._gp] = u_prev
+            h_u[self._gp + Nc] = -u_prev
 
     def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
         """The rate rows ``du_0 = u_0 - u_prev``: only their first row per axis moves."""
@@ -639,6 +642,11 @@ class PlaneMPC:
                            iterations=int(res.info.iter), solve_ms=1e3 * (t2 - t1),
                            update_ms=1e3 * (t1 - t0), predicted=pred)
 
+    def dense_point(self, x: np.ndarray) -> np.ndarray:
+        """The point ``x`` of this form's QP as the dense form's decision vector
+        ``[U | s | t | e | g]`` (the tests and ``bench/mpc.py`` compare the forms)."""
+        return np.array(x[:self.iG + self.nG], dtype=float)
+
     def _predicted(self, x: np.ndarray, uf: np.ndarray, free: np.ndarray) -> np.ndarray:
         """``(Np, d)`` predicted outputs: free response plus the inputs' ``uf`` (by axis)."""
         return (free + self._Gblk @ uf).reshape(self.d, self.Np).T
@@ -710,6 +718,14 @@ class SparsePlaneMPC(PlaneMPC):
     matrices are built once per shape, in compressed columns; a new corridor rewrites
     only the values of its rows (same pattern: zero normal components are stored),
     every step updates ``c``, ``b``, ``h_l``, ``h_u``, ``x_l``, ``x_u``.
+
+    The l1 LP's input changes are variables too: the ``g`` block holds ``du+`` then
+    ``du-`` (``du = du+ - du-``, each in ``[0, rate_limit]``), tied to the inputs by
+    equality rows ``Dm U - du+ + du- = u_prev e_0`` after the model's, and weighted
+    ``du+ + du-``, which at the optimum is ``|du|`` (the LP never pays for both parts).
+    So the rate limit is two bounds and ``|du|`` needs no rows: ``d Nc`` equality rows
+    for ``3 d Nc`` inequality rows, the same LP, a fifth off PIQP's solve at Np = 50
+    (docs/mpc.md). :meth:`dense_point` maps a point back.
     """
 
     def _wall_rows(self) -> int:
@@ -717,9 +733,17 @@ class SparsePlaneMPC(PlaneMPC):
 
     def _layout(self) -> None:
         super()._layout()
+        d, Np, Nc = self.d, self.Np, self.Nc
+        self.p = d * Np                                               # equality rows
+        if self.l1:             # du+, du- as variables: no rate rows, no |du| rows
+            self.nG, self.nGr = 2 * d * Nc, 0
+            self.n = self.iG + self.nG
+            self.r_corr = 0
+            self.r_wall = self.r_abs = Np * self.Rc
+            self.m = self.r_abs + 2 * (self.nT + self.nE)
+            self.p += d * Nc                                          # du = du+ - du-
         self.iY = self.n
-        self.n = self.iY + self.d * self.Np
-        self.p = self.d * self.Np                                     # equality rows
+        self.n = self.iY + d * Np
 
     def _predictions(self, augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
                      ) -> None:
@@ -752,7 +776,7 @@ class SparsePlaneMPC(PlaneMPC):
             vals.append(np.broadcast_to(np.asarray(v, float), r.shape).ravel())
 
         ar = np.arange(Nc)
-        for a in range(d):                                          # rate rows: Dm U_a
+        for a in range(d if self.r_corr else 0):                    # rate rows: Dm U_a
             put(a * Nc + ar, a * Nc + ar, 1.0)
             put(a * Nc + ar[1:], a * Nc + ar[:-1], -1.0)
         jr = self.r_corr + np.arange(Np * R)
@@ -781,13 +805,21 @@ class SparsePlaneMPC(PlaneMPC):
             rr = slice(a * Np, (a + 1) * Np)
             A[rr, self._ycols(a)] = self._E[a]
             A[rr, a * Nc:(a + 1) * Nc] = -self._EG[a]
+        if self.l1:             # Dm U_a - du+_a + du-_a = u_prev,a e_0
+            nU = d * Nc
+            for a in range(d):
+                rr = slice(d * Np + a * Nc, d * Np + (a + 1) * Nc)
+                A[rr, a * Nc:(a + 1) * Nc] = self.Dm
+                A[rr, self.iG + a * Nc:self.iG + (a + 1) * Nc] = -np.eye(Nc)
+                A[rr, self.iG + nU + a * Nc:self.iG + nU + (a + 1) * Nc] = np.eye(Nc)
         self.A = sp.csc_matrix(A)
         self.b = np.zeros(self.p)
         self.P = np.zeros((self.n, self.n))
         self.c0 = np.zeros(self.n)
 
     def _l1_rows(self, put) -> None:
-        """``|.|`` by slacks as in the dense form, the tracking rows on the outputs."""
+        """``|.|`` by slacks as in the dense form, the tracking rows on the outputs; no
+        ``|du|`` rows (``du+ + du-``, :class:`SparsePlaneMPC`)."""
         d, Nc = self.d, self.Nc
         Kw = self.tracked.size
         r = self.r_abs
@@ -799,14 +831,11 @@ class SparsePlaneMPC(PlaneMPC):
                 put(r + kk, self.iT + a * Kw + kk, -1.0)
                 r += Kw
         ar = np.arange(Nc)
-        for base in (self.iE, self.iG):
-            for a in range(d):
-                for sign in (1.0, -1.0):
-                    put(r + ar, a * Nc + ar, sign)
-                    if base == self.iG:
-                        put(r + ar[1:], a * Nc + ar[:-1], -sign)
-                    put(r + ar, base + a * Nc + ar, -1.0)
-                    r += Nc
+        for a in range(d):
+            for sign in (1.0, -1.0):
+                put(r + ar, a * Nc + ar, sign)
+                put(r + ar, self.iE + a * Nc + ar, -1.0)
+                r += Nc
 
     def _l1_cost(self) -> None:
         self._l1_weights()   # (the |.| rows are among the constraint rows here)
@@ -826,6 +855,8 @@ class SparsePlaneMPC(PlaneMPC):
         super()._bounds()
         self.x_l[self.iY:] = -np.inf                                  # outputs are free
         self.x_u[self.iT:self.iY] = 1e3         # finite from the set-up: _abs_bounds
+        if self.l1:                             # du+, du-: the rate limit
+            self.x_u[self.iG:self.iY] = np.tile(np.repeat(self.rate_max, self.Nc), 2)
 
     def _setup_piqp(self) -> None:
         """PIQP's sparse solver, set up once; ``update()`` with same-pattern data."""
@@ -876,6 +907,7 @@ class SparsePlaneMPC(PlaneMPC):
                 Mc[self._ycols(a), :nzp] = (2.0 * self.w / self.sigma[a] ** 2)[:, None] \
                     * Mo[a][None, :]
         self._Mo, self._Mc = Mo, Mc
+        self._du0 = d * Np + np.arange(d) * Nc          # l1: the rows of du_0 in A
         # one product a step: the model rows' b, the free response F z (the walls) and
         # the outputs' free part Y_free = F z - y_0 (the bounds' shift)
         self._Mstep = np.vstack([Mb, self._Fblk, self._Fblk - np.repeat(Mo, Np, axis=0)])
@@ -903,8 +935,6 @@ class SparsePlaneMPC(PlaneMPC):
             self._reach_t = np.concatenate([self._reach[a] * ulim[a] for a in range(d)])
             self._sig_t = np.repeat(self.sigma, Kw)
             self._ulim1 = ulim + 1.0
-            for a in range(d):
-                self.x_u[self.iG + a * Nc:self.iG + (a + 1) * Nc] = 2.0 * ulim[a] + 1.0
 
     def _abs_bounds(self, z: np.ndarray, refs: np.ndarray, u_prev: np.ndarray,
                     dist: np.ndarray) -> None:
@@ -918,7 +948,6 @@ class SparsePlaneMPC(PlaneMPC):
         x_u[self.iT:self.iT + self.nT] = \
             (np.abs(free - refs[self.tracked].T.ravel()) + self._reach_t) / self._sig_t + 1.0
         x_u[self.iE:self.iE + self.nE] = np.repeat(self._ulim1 + np.abs(dist), self.Nc)
-        x_u[self.iG + self._first] = self._ulim1 + np.abs(u_prev)
 
     def set_corridor(self, normals: np.ndarray, key: tuple | None = None) -> bool:
         """Install the corridor normals ``(Np, R, d)``: only the obstacle rows' values of
@@ -967,6 +996,21 @@ class SparsePlaneMPC(PlaneMPC):
         status = self.solver.solve()
         t2 = time.perf_counter()
         return self._solution(status, out, t0, t1, t2)
+
+    def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
+        """l2: the rate rows (:meth:`PlaneMPC._set_rate_bounds`); l1: the right-hand side
+        of ``du_0 = u_0 - u_prev`` in the equality rows."""
+        if self.r_corr:
+            super()._set_rate_bounds(u_prev)
+        else:
+            self.b[self._du0] = u_prev
+
+    def dense_point(self, x: np.ndarray) -> np.ndarray:
+        v = np.array(x[:self.iG + self.nG], dtype=float)
+        if not self.l1:
+            return v
+        nU = self.nU                                    # |du| = du+ + du- at the optimum
+        return np.concatenate([v[:self.iG], v[self.iG:self.iG + nU] + v[self.iG + nU:]])
 
     def _output_bounds(self, offsets: np.ndarray, bf: np.ndarray, z: np.ndarray,
                        u_prev: np.ndarray) -> None:
