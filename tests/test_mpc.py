@@ -352,11 +352,13 @@ def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
         # walls around the stop: some crossed by it, some not
         hi = stop + rng.uniform(-2.0, 2.0, nW)
         lo = np.minimum(stop - rng.uniform(-2.0, 2.0, nW), hi - 0.1)
-        hl, hu = m._wall_bounds(lo, hi, z, u_prev)
+        hl, hu = np.empty(nW), np.empty(nW)
+        room = np.concatenate([hi, -lo]) - np.tile(m._any_reach, 2)
+        m._wall_bounds(lo, hi, room, z, u_prev, hl, hu)
         assert np.all(hl <= stop + 1e-12) and np.all(stop <= hu + 1e-12)     # feasible
         inside_hi, inside_lo = stop <= hi, stop >= lo
-        np.testing.assert_array_equal(hu[inside_hi], hi[inside_hi])          # unchanged
-        np.testing.assert_array_equal(hl[inside_lo], lo[inside_lo])
+        np.testing.assert_allclose(hu[inside_hi], hi[inside_hi], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(hl[inside_lo], lo[inside_lo], rtol=0, atol=1e-12)
         np.testing.assert_allclose(hu[~inside_hi], stop[~inside_hi])         # just enough
         np.testing.assert_allclose(hl[~inside_lo], stop[~inside_lo])
         assert m._widened == pytest.approx(max(0.0, (stop - hi).max(), (lo - stop).max()))
@@ -364,8 +366,11 @@ def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
     assert widened_some > 50
     # walls no input can reach: returned as they are, nothing widened
     far = m._any_reach + 1.0
-    hl, hu = m._wall_bounds(-far, far, np.zeros(m.nz_plane), m.u_max.copy())
-    assert hl is not None and np.array_equal(hu, far) and m._widened == 0.0
+    hl, hu = np.empty(nW), np.empty(nW)
+    m._wall_bounds(-far, far, np.ones(2 * nW), np.zeros(m.nz_plane), m.u_max.copy(), hl, hu)
+    np.testing.assert_allclose(hu, far)
+    np.testing.assert_allclose(hl, -far)
+    assert m._widened == 0.0
 
 
 @pytest.mark.parametrize("form", ["dense", "sparse"])

@@ -418,23 +418,28 @@ class PlaneMPC:
         ramp += hold[:, None]
         return self._ramp_flat
 
-    def _wall_bounds(self, lo: np.ndarray, hi: np.ndarray, z: np.ndarray,
-                     u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bounds ``lo <= Gamma U <= hi`` (``(d Np,)`` by axis: the walls less the free
-        response) widened only where the quickest stop (:meth:`_stop_inputs`) would leave
+    def _wall_bounds(self, lo: np.ndarray, hi: np.ndarray, room: np.ndarray,
+                     z: np.ndarray, u_prev: np.ndarray, hl: np.ndarray, hu: np.ndarray
+                     ) -> None:
+        """Bounds ``hl <= Gamma U <= hu`` (``(d Np,)`` by axis, written in place) that keep
+        the predicted outputs inside the walls, ``lo .. hi`` less the free response
+        ``F z``, widened only where the quickest stop (:meth:`_stop_inputs`) would leave
         them; the largest widening, in plane units, goes to the step's reported slack.
-        Where no input inside its bounds reaches a wall (``_any_reach``, the common case)
-        nothing is computed."""
-        nW = self.d * self.Np
-        reach = self._any_reach[:nW]
-        if np.minimum.reduce(hi - reach) >= 0.0 and np.minimum.reduce(-reach - lo) >= 0.0:
+
+        ``room`` ``(2 d Np,)`` is each wall's distance from the free response less the
+        farthest any input inside its bounds takes ``Gamma U`` (``_any_reach``):
+        ``[hi - reach; -lo - reach]``. Where all of it is >= 0 (the common case) no stop
+        can leave a wall and nothing more is computed."""
+        if np.minimum.reduce(room) >= 0.0:
             self._widened = 0.0
-            return lo, hi
+            hu[:] = hi
+            hl[:] = lo
+            return
         stop = self._Gblk @ self._stop_inputs(z, u_prev)
-        hu, hl = np.maximum(hi, stop), np.minimum(lo, stop)
+        np.maximum(hi, stop, out=hu)
+        np.minimum(lo, stop, out=hl)
         self._widened = max(float(np.maximum.reduce(hu - hi)),
                             float(np.maximum.reduce(lo - hl)))
-        return hl, hu
 
     def _per_step_data(self) -> None:
         """Index arrays and matrices that let :meth:`solve` update every vector with a few
@@ -470,6 +475,8 @@ class PlaneMPC:
         self._any_reach = np.abs(G) @ ulim
         self._c = self.c0.copy()
         self._hu_corr = self.h_u[self.r_corr:self.r_wall]           # a view: the obstacles
+        self._hl_wall = self.h_l[self.r_wall:self.r_abs]            # views: the walls' rows
+        self._hu_wall = self.h_u[self.r_wall:self.r_abs]
         self._k_rate = np.arange(1, Nc + 1)[None, :] * self.rate_max[:, None]   # (d, Nc)
         self._k_rate_lo = -self._k_rate
         self._ramp_flat = np.zeros(d * Nc)
@@ -517,8 +524,9 @@ class PlaneMPC:
         H = np.hstack([Hz, Hr, Hu])
         nz, R = self.nz_plane, self.R
         at_off = nz + Np * d + d
-        self._theta = np.empty(at_off + Np * R)                 # [z | refs | u_prev | offsets]
-        self._at_off = slice(at_off, None)
+        self._theta = np.empty(at_off + Np * R + 1)        # [z | refs | u_prev | offsets | 1]
+        self._theta[-1] = 1.0
+        self._at_off = slice(at_off, at_off + Np * R)
         if self.l1:
             rows = np.concatenate([a * Np + self.tracked for a in range(d)])
             # the tracking errors at the weighted steps, by axis (its rows replace H's)
@@ -528,24 +536,30 @@ class PlaneMPC:
                            / sig[rows, None], np.zeros((rows.size, d))])
         # every product of the step at once, Θ θ: the cost's c_U (l1: the tracking
         # errors), the obstacle rows' bounds b_jk - a_jk . F_j z (set_corridor writes the
-        # z part), the walls' hi - F z and lo - F z (by axis), the free response F z (for
-        # the predictions), by rows
+        # z part), the walls' room (:meth:`_wall_bounds`: hi - F z - reach and
+        # F z - lo - reach, by axis), the free response F z (for the predictions), by rows
         nH, nC, nW, Rc = H.shape[0], Np * self.Rc, d * Np, self.Rc
-        Th = np.zeros((nH + nC + 3 * nW, self._theta.size))
+        Th = np.zeros((nH + nC + 5 * nW, self._theta.size))
         Th[:nH, :H.shape[1]] = H
         j, k = np.divmod(np.arange(nC), Rc) if Rc else (np.zeros(0, int),) * 2
         Th[nH + np.arange(nC), at_off + j * R + k] = 1.0
         ja = np.arange(nW)
         a, j = np.divmod(ja, Np)
         Th[nH + nC + ja, at_off + j * R + Rc + a] = 1.0             # +e_a row: hi
-        Th[nH + nC + nW + ja, at_off + j * R + Rc + d + a] = -1.0   # -e_a row: -lo
-        Th[nH + nC:nH + nC + 2 * nW, :nz] = -np.vstack([Fb, Fb])
-        Th[nH + nC + 2 * nW:, :nz] = Fb
+        Th[nH + nC + nW + ja, at_off + j * R + Rc + d + a] = 1.0    # -e_a row: -lo
+        Th[nH + nC:nH + nC + 2 * nW, :nz] = np.vstack([-Fb, Fb])
+        Th[nH + nC:nH + nC + 2 * nW, -1] = -np.tile(self._any_reach, 2)
+        w = nH + nC + 2 * nW                                        # hi - F z, lo - F z
+        Th[w:w + nW] = Th[nH + nC:nH + nC + nW]
+        Th[w + nW:w + 2 * nW] = -Th[nH + nC + nW:nH + nC + 2 * nW]
+        Th[w:w + 2 * nW, -1] = 0.0
+        Th[w + 2 * nW:, :nz] = Fb
         self._Theta = Th
         self._at_corr = slice(nH, nH + nC)
-        self._at_hi = slice(nH + nC, nH + nC + nW)
-        self._at_lo = slice(nH + nC + nW, nH + nC + 2 * nW)
-        self._at_free = slice(nH + nC + 2 * nW, None)
+        self._at_room = slice(nH + nC, w)
+        self._at_hi = slice(w, w + nW)
+        self._at_lo = slice(w + nW, w + 2 * nW)
+        self._at_free = slice(w + 2 * nW, None)
         self._nH = nH
 
     def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
@@ -593,8 +607,8 @@ class PlaneMPC:
             c[:self._nH] = prod[:self._nH]
         self._set_rate_bounds(u_prev)
         self._hu_corr[:] = prod[self._at_corr]
-        self.h_l[self.r_wall:self.r_abs], self.h_u[self.r_wall:self.r_abs] = \
-            self._wall_bounds(prod[self._at_lo], prod[self._at_hi], z, u_prev)
+        self._wall_bounds(prod[self._at_lo], prod[self._at_hi], prod[self._at_room], z,
+                          u_prev, self._hl_wall, self._hu_wall)
         free = prod[self._at_free]
         if self._G_dirty:
             self._update_with_G(c=c, h_l=self.h_l, h_u=h_u)
@@ -908,6 +922,8 @@ class SparsePlaneMPC(PlaneMPC):
                     * Mo[a][None, :]
         self._Mo, self._Mc = Mo, Mc
         self._du0 = d * Np + np.arange(d) * Nc          # l1: the rows of du_0 in A
+        self._any_reach2 = np.tile(self._any_reach, 2)
+        self._bounds_buf = np.zeros((2, d * Np))
         # one product a step: the model rows' b, the free response F z (the walls) and
         # the outputs' free part Y_free = F z - y_0 (the bounds' shift)
         self._Mstep = np.vstack([Mb, self._Fblk, self._Fblk - np.repeat(Mo, Np, axis=0)])
@@ -1022,8 +1038,11 @@ class SparsePlaneMPC(PlaneMPC):
         nW = d * self.Np
         free, shift = bf[p:p + nW], bf[p + nW:]
         walls = offsets[:, Rc:].T                                    # (2 d, Np)
-        hl, hu = self._wall_bounds(np.negative(walls[d:].ravel()) - free,
-                                   walls[:d].ravel() - free, z, u_prev)
+        hi = walls[:d].ravel() - free
+        lo = np.negative(walls[d:].ravel()) - free
+        room = np.concatenate([hi, -lo]) - self._any_reach2
+        hl, hu = self._bounds_buf
+        self._wall_bounds(lo, hi, room, z, u_prev, hl, hu)
         np.add(np.minimum(hu, self._reach_hi), shift, out=self.x_u[self.iY:])
         np.add(np.maximum(hl, self._reach_lo), shift, out=self.x_l[self.iY:])
 
