@@ -302,8 +302,9 @@ class PlaneController:
         ``backoff_counts``, §6, fig. 6.1). A route planned around the obstacles grown by
         it (:func:`room_for_control`) lies inside every tightened corridor; a route that
         touches the obstacles (margin 0) does not, the QP then lives on its slack
-        (one per step, shared by every row) and the motion between samples could cut a
-        corner by a fraction of a count (``shovel study weights``: W3, real plant)."""
+        (one per step, shared by every obstacle row) and the motion between samples could
+        cut a corner by a fraction of a count (``shovel study weights``: W3, real
+        plant)."""
         return self.backoff.copy()
 
     def _clear_route(self) -> None:

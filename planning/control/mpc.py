@@ -586,7 +586,9 @@ class PlaneMPC:
         ``z`` the plane axes' augmented states stacked (axis by axis, each
         ``[x_a; d_a]``), ``u_prev`` (d,) the inputs applied over the last step, ``refs``
         (Np, d) the reference, ``offsets`` (Np, R) the corridor bounds matching the
-        installed normals.
+        installed normals, finite: the walls make every corridor row so
+        (:func:`~.corridor.route_corridors`), and PIQP zeroes a row whose bounds are
+        infinite.
         """
         t0 = time.perf_counter()
         th = self._theta
