@@ -96,8 +96,8 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             return
         q = ctl.mpc.qp_data()
         x_piqp = np.asarray(ctl.mpc.solver.result.x).copy()
-        u_piqp = ctl.mpc.dense_point(x_piqp)[:nU]     # the inputs (the l1 multistage LP
-        # holds the parts of u + d)
+        u_piqp = ctl.mpc.dense_point(x_piqp)[:nU]     # the inputs, as in the dense form's
+        # variables (the l1 multistage LP also holds du+, du-)
         f_piqp = objective(q, x_piqp)
         n = q["c"].size
         Aeq, beq = q.get("A", np.zeros((0, n))), q.get("b", np.zeros(0))

@@ -341,6 +341,8 @@ def test_quickest_stop_keeps_the_hard_constraints_and_ends_holding(cfg, models, 
 
 @pytest.mark.parametrize("form", ["dense", "sparse"])
 def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
+    """Each wall moves out to the quickest stop's prediction where that leaves it, and
+    nowhere else; the widening is the step's reported slack."""
     m = _controller(cfg, models, horizon=12, control_horizon=12, form=form).mpc
     rng = np.random.default_rng(3)
     nW = m.d * m.Np
