@@ -534,33 +534,63 @@ class PlaneMPC:
                            -np.eye(Np * d)[[j * d + a for a in range(d)
                                             for j in self.tracked]]
                            / sig[rows, None], np.zeros((rows.size, d))])
-        # every product of the step at once, Θ θ: the cost's c_U (l1: the tracking
-        # errors), the obstacle rows' bounds b_jk - a_jk . F_j z (set_corridor writes the
-        # z part), the walls' room (:meth:`_wall_bounds`: hi - F z - reach and
-        # F z - lo - reach, by axis), the free response F z (for the predictions), by rows
-        nH, nC, nW, Rc = H.shape[0], Np * self.Rc, d * Np, self.Rc
-        Th = np.zeros((nH + nC + 5 * nW, self._theta.size))
-        Th[:nH, :H.shape[1]] = H
+        # every vector of the step from one product, Θ θ, written in place into one buffer
+        # whose parts are c, h_l and h_u themselves (the arrays PIQP is updated with),
+        # then the walls' room (:meth:`_wall_bounds`) and the free response F z (for the
+        # predictions). Constants come from θ's last entry, 1 (the infinite ones too: a
+        # row holding only -inf there stays -inf); set_corridor writes the obstacle
+        # rows' z part, -a_jk . F_j z
+        n, m, nC, nW, Rc = self.n, self.m, Np * self.Rc, d * Np, self.Rc
+        iL, iU, iW = n, n + m, n + 2 * m                 # where h_l, h_u, the room start
+        Th = np.zeros((iW + 3 * nW, self._theta.size))
+        if self.l1:
+            Th[:n, -1] = self.c0                          # the LP's cost does not move
+        else:
+            Th[:nU, :H.shape[1]] = H                      # c_U; the slacks' weights: c0
+            Th[nU:n, -1] = self.c0[nU:]
+        Th[iL:iU, -1] = self.h_l                          # the set-up's h_l, h_u: rate
+        Th[iU:iW, -1] = self.h_u                          # limits, -inf, l1 rows' zeros
+        Th[iL + self._first, at_off - d + np.arange(d)] = 1.0     # du_0 = u_0 - u_prev
+        Th[iU + self._first, at_off - d + np.arange(d)] = 1.0
+        oc = iU + self.r_corr + np.arange(nC)             # the obstacle rows' offsets
         j, k = np.divmod(np.arange(nC), Rc) if Rc else (np.zeros(0, int),) * 2
-        Th[nH + np.arange(nC), at_off + j * R + k] = 1.0
+        Th[oc, -1] = 0.0
+        Th[oc, at_off + j * R + k] = 1.0
         ja = np.arange(nW)
         a, j = np.divmod(ja, Np)
-        Th[nH + nC + ja, at_off + j * R + Rc + a] = 1.0             # +e_a row: hi
-        Th[nH + nC + nW + ja, at_off + j * R + Rc + d + a] = 1.0    # -e_a row: -lo
-        Th[nH + nC:nH + nC + 2 * nW, :nz] = np.vstack([-Fb, Fb])
-        Th[nH + nC:nH + nC + 2 * nW, -1] = -np.tile(self._any_reach, 2)
-        w = nH + nC + 2 * nW                                        # hi - F z, lo - F z
-        Th[w:w + nW] = Th[nH + nC:nH + nC + nW]
-        Th[w + nW:w + 2 * nW] = -Th[nH + nC + nW:nH + nC + 2 * nW]
-        Th[w:w + 2 * nW, -1] = 0.0
-        Th[w + 2 * nW:, :nz] = Fb
+        hi_col, nlo_col = at_off + j * R + Rc + a, at_off + j * R + Rc + d + a
+        wl, wu = iL + self.r_wall + ja, iU + self.r_wall + ja     # the walls' rows
+        Th[wl, -1] = Th[wu, -1] = 0.0
+        Th[wu, hi_col] = 1.0                                       # hi - F z
+        Th[wl, nlo_col] = -1.0                                     # lo - F z
+        Th[wu, :nz] = Th[wl, :nz] = -Fb
+        Th[iW + ja, hi_col] = 1.0                                  # room: hi - F z - reach
+        Th[iW + nW + ja, nlo_col] = 1.0                            # F z - lo - reach
+        Th[iW:iW + 2 * nW, :nz] = np.vstack([-Fb, Fb])
+        Th[iW:iW + 2 * nW, -1] = -np.tile(self._any_reach, 2)
+        Th[iW + 2 * nW:, :nz] = Fb
+        if self.l1:     # the |.| rows: tracking errors, u + d, du_0 = u_0 - u_prev
+            Kw = self.tracked.size
+            Th[iU + self._tp, :H.shape[1]] = -H
+            Th[iU + self._tp + Kw, :H.shape[1]] = H
+            for a in range(d):
+                ep = self._ep[a * Nc:(a + 1) * Nc]
+                Th[iU + ep, self._dist_at[a]] = -1.0
+                Th[iU + ep + Nc, self._dist_at[a]] = 1.0
+                if self.nGr:
+                    Th[iU + self._gp[a], at_off - d + a] = 1.0
+                    Th[iU + self._gp[a] + Nc, at_off - d + a] = -1.0
         self._Theta = Th
-        self._at_corr = slice(nH, nH + nC)
-        self._at_room = slice(nH + nC, w)
-        self._at_hi = slice(w, w + nW)
-        self._at_lo = slice(w + nW, w + 2 * nW)
-        self._at_free = slice(w + 2 * nW, None)
-        self._nH = nH
+        self._prod = buf = np.zeros(Th.shape[0])
+        buf[:n], buf[iL:iU], buf[iU:iW] = self._c, self.h_l, self.h_u
+        self._c, self.h_l, self.h_u = buf[:n], buf[iL:iU], buf[iU:iW]     # views
+        self._rate_rows = (self.h_l[0:nU:Nc], self.h_u[0:nU:Nc])
+        self._hu_corr = self.h_u[self.r_corr:self.r_wall]
+        self._hl_wall = self.h_l[self.r_wall:self.r_abs]
+        self._hu_wall = self.h_u[self.r_wall:self.r_abs]
+        self._at_corr = slice(iU + self.r_corr, iU + self.r_wall)
+        self._at_room = slice(iW, iW + 2 * nW)
+        self._at_free = slice(iW + 2 * nW, None)
 
     def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
         """The LP's ``|u + d|`` and ``|du|`` rows this step (the same in both forms): the
@@ -597,25 +627,19 @@ class PlaneMPC:
         th[nz:self._at_off.start - self.d] = refs.ravel()
         th[self._at_off.start - self.d:self._at_off.start] = u_prev
         th[self._at_off] = offsets.ravel()
-        h_u = self.h_u
-        c = self._c
-        prod = self._Theta @ th
-        if self.l1:
-            et = prod[:self._nH]
-            h_u[self._tp] = -et
-            h_u[self._tp + self.tracked.size] = et
-            self._l1_input_bounds(z[self._dist_at], u_prev)
+        prod = self._prod
+        np.matmul(self._Theta, th, out=prod)            # c, h_l, h_u, the walls' room
+        room = prod[self._at_room]
+        if np.minimum.reduce(room) < 0.0:               # a stop might leave a wall
+            self._wall_bounds(self._hl_wall.copy(), self._hu_wall.copy(), room, z, u_prev,
+                              self._hl_wall, self._hu_wall)
         else:
-            c[:self._nH] = prod[:self._nH]
-        self._set_rate_bounds(u_prev)
-        self._hu_corr[:] = prod[self._at_corr]
-        self._wall_bounds(prod[self._at_lo], prod[self._at_hi], prod[self._at_room], z,
-                          u_prev, self._hl_wall, self._hu_wall)
+            self._widened = 0.0
         free = prod[self._at_free]
         if self._G_dirty:
-            self._update_with_G(c=c, h_l=self.h_l, h_u=h_u)
+            self._update_with_G(c=self._c, h_l=self.h_l, h_u=self.h_u)
         else:
-            self.solver.update(c=c, h_l=self.h_l, h_u=h_u)
+            self.solver.update(c=self._c, h_l=self.h_l, h_u=self.h_u)
         t1 = time.perf_counter()
         status = self.solver.solve()
         t2 = time.perf_counter()
