@@ -1078,7 +1078,7 @@ class SparsePlaneMPC(PlaneMPC):
 
 #: per cost, from this many predicted steps ``form = "auto"`` takes the sparse form: where
 #: it was the faster in bench/mpc.py (the l1 LP's condensed rows are dense in U early)
-SPARSE_FROM_HORIZON = {"l2": 7, "l1": 4}
+SPARSE_FROM_HORIZON = {"l2": 9, "l1": 3}
 
 
 def plane_mpc(augmented: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
