@@ -354,9 +354,9 @@ def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
         # walls around the stop: some crossed by it, some not
         hi = stop + rng.uniform(-2.0, 2.0, nW)
         lo = np.minimum(stop - rng.uniform(-2.0, 2.0, nW), hi - 0.1)
-        hl, hu = np.empty(nW), np.empty(nW)
+        hl, hu = lo.copy(), hi.copy()                   # widened in place
         room = np.concatenate([hi, -lo]) - np.tile(m._any_reach, 2)
-        m._wall_bounds(lo, hi, room, z, u_prev, hl, hu)
+        m._wall_bounds(hl, hu, room, z, u_prev)
         assert np.all(hl <= stop + 1e-12) and np.all(stop <= hu + 1e-12)     # feasible
         inside_hi, inside_lo = stop <= hi, stop >= lo
         np.testing.assert_allclose(hu[inside_hi], hi[inside_hi], rtol=0, atol=1e-12)
@@ -368,8 +368,8 @@ def test_walls_widen_only_where_the_stop_leaves_them(cfg, models, form):
     assert widened_some > 50
     # walls no input can reach: returned as they are, nothing widened
     far = m._any_reach + 1.0
-    hl, hu = np.empty(nW), np.empty(nW)
-    m._wall_bounds(-far, far, np.ones(2 * nW), np.zeros(m.nz_plane), m.u_max.copy(), hl, hu)
+    hl, hu = -far, far.copy()
+    m._wall_bounds(hl, hu, np.ones(2 * nW), np.zeros(m.nz_plane), m.u_max.copy())
     np.testing.assert_allclose(hu, far)
     np.testing.assert_allclose(hl, -far)
     assert m._widened == 0.0

@@ -419,12 +419,11 @@ class PlaneMPC:
         return self._ramp_flat
 
     def _wall_bounds(self, lo: np.ndarray, hi: np.ndarray, room: np.ndarray,
-                     z: np.ndarray, u_prev: np.ndarray, hl: np.ndarray, hu: np.ndarray
-                     ) -> None:
-        """Bounds ``hl <= Gamma U <= hu`` (``(d Np,)`` by axis, written in place) that keep
-        the predicted outputs inside the walls, ``lo .. hi`` less the free response
-        ``F z``, widened only where the quickest stop (:meth:`_stop_inputs`) would leave
-        them; the largest widening, in plane units, goes to the step's reported slack.
+                     z: np.ndarray, u_prev: np.ndarray) -> None:
+        """The bounds ``lo <= Gamma U <= hi`` (``(d Np,)`` by axis: the walls less the free
+        response ``F z``) widened in place only where the quickest stop
+        (:meth:`_stop_inputs`) would leave them; the largest widening, in plane units,
+        goes to the step's reported slack.
 
         ``room`` ``(2 d Np,)`` is each wall's distance from the free response less the
         farthest any input inside its bounds takes ``Gamma U`` (``_any_reach``):
@@ -432,14 +431,12 @@ class PlaneMPC:
         can leave a wall and nothing more is computed."""
         if np.minimum.reduce(room) >= 0.0:
             self._widened = 0.0
-            hu[:] = hi
-            hl[:] = lo
             return
         stop = self._Gblk @ self._stop_inputs(z, u_prev)
-        np.maximum(hi, stop, out=hu)
-        np.minimum(lo, stop, out=hl)
-        self._widened = max(float(np.maximum.reduce(hu - hi)),
-                            float(np.maximum.reduce(lo - hl)))
+        self._widened = max(0.0, float(np.maximum.reduce(stop - hi)),
+                            float(np.maximum.reduce(lo - stop)))
+        np.maximum(hi, stop, out=hi)
+        np.minimum(lo, stop, out=lo)
 
     def _per_step_data(self) -> None:
         """Index arrays and matrices that let :meth:`solve` update every vector with a few
@@ -475,8 +472,6 @@ class PlaneMPC:
         self._any_reach = np.abs(G) @ ulim
         self._c = self.c0.copy()
         self._hu_corr = self.h_u[self.r_corr:self.r_wall]           # a view: the obstacles
-        self._hl_wall = self.h_l[self.r_wall:self.r_abs]            # views: the walls' rows
-        self._hu_wall = self.h_u[self.r_wall:self.r_abs]
         self._k_rate = np.arange(1, Nc + 1)[None, :] * self.rate_max[:, None]   # (d, Nc)
         self._k_rate_lo = -self._k_rate
         self._ramp_flat = np.zeros(d * Nc)
@@ -592,17 +587,6 @@ class PlaneMPC:
         self._at_room = slice(iW, iW + 2 * nW)
         self._at_free = slice(iW + 2 * nW, None)
 
-    def _l1_input_bounds(self, dist: np.ndarray, u_prev: np.ndarray) -> None:
-        """The LP's ``|u + d|`` and ``|du|`` rows this step (the same in both forms): the
-        disturbance estimate ``dist`` and the last input ``u_prev`` shift them."""
-        Nc, h_u = self.Nc, self.h_u
-        dr = np.repeat(dist, Nc)
-        h_u[self._ep] = -dr
-        h_u[self._ep + Nc] = dr
-        if self.nGr:
-            h_u[self._gp] = u_prev
-            h_u[self._gp + Nc] = -u_prev
-
     def _set_rate_bounds(self, u_prev: np.ndarray) -> None:
         """The rate rows ``du_0 = u_0 - u_prev``: only their first row per axis moves."""
         lo, hi = self._rate_rows
@@ -629,12 +613,7 @@ class PlaneMPC:
         th[self._at_off] = offsets.ravel()
         prod = self._prod
         np.matmul(self._Theta, th, out=prod)            # c, h_l, h_u, the walls' room
-        room = prod[self._at_room]
-        if np.minimum.reduce(room) < 0.0:               # a stop might leave a wall
-            self._wall_bounds(self._hl_wall.copy(), self._hu_wall.copy(), room, z, u_prev,
-                              self._hl_wall, self._hu_wall)
-        else:
-            self._widened = 0.0
+        self._wall_bounds(self._hl_wall, self._hu_wall, prod[self._at_room], z, u_prev)
         free = prod[self._at_free]
         if self._G_dirty:
             self._update_with_G(c=self._c, h_l=self.h_l, h_u=self.h_u)
@@ -793,7 +772,6 @@ class SparsePlaneMPC(PlaneMPC):
                for a, (Az, Bz, _) in enumerate(augmented)]
         self._E = [r[0] for r in rec]
         self._EG = [r[1] for r in rec]
-        self._reach = [np.abs(G[self.w > 0]).sum(axis=1) for G in self.Gam]
 
     def _ycols(self, a: int) -> np.ndarray:
         """``(Np,)`` the column of axis ``a``'s output at each predicted step."""
@@ -946,13 +924,12 @@ class SparsePlaneMPC(PlaneMPC):
                 # 2 w_j (y_j - r_j) / sigma^2 with y_j = Y_j + y_0: the y_0 part here
                 Mc[self._ycols(a), :nzp] = (2.0 * self.w / self.sigma[a] ** 2)[:, None] \
                     * Mo[a][None, :]
-        self._Mo, self._Mc = Mo, Mc
+        self._Mc = Mc
         self._du0 = d * Np + np.arange(d) * Nc          # l1: the rows of du_0 in A
         self._any_reach2 = np.tile(self._any_reach, 2)
-        self._bounds_buf = np.zeros((2, d * Np))
-        # one product a step: the model rows' b, the free response F z (the walls) and
-        # the outputs' free part Y_free = F z - y_0 (the bounds' shift)
-        self._Mstep = np.vstack([Mb, self._Fblk, self._Fblk - np.repeat(Mo, Np, axis=0)])
+        # one product a step: the model rows' b, the free response F z (the walls), the
+        # outputs' free part Y_free = F z - y_0 (the bounds' shift) and the outputs y_0
+        self._Mstep = np.vstack([Mb, self._Fblk, self._Fblk - np.repeat(Mo, Np, axis=0), Mo])
         # Gamma U over every input inside the input bounds and a step beyond (sigma: a
         # step's travel at full speed)
         up = [np.full(Nc, v) for v in self.u_max]
@@ -974,7 +951,7 @@ class SparsePlaneMPC(PlaneMPC):
             Kw = self.tracked.size
             rows = np.concatenate([a * Np + self.tracked for a in range(d)])
             self._Ft = self._Fblk[rows]
-            self._reach_t = np.concatenate([self._reach[a] * ulim[a] for a in range(d)])
+            self._reach_t = self._any_reach[rows]      # sum |Gamma| u_max at those steps
             self._sig_t = np.repeat(self.sigma, Kw)
             self._ulim1 = ulim + 1.0
 
@@ -1007,8 +984,8 @@ class SparsePlaneMPC(PlaneMPC):
               offsets: np.ndarray) -> MPCSolution:
         """As :meth:`PlaneMPC.solve`: the same arguments, the same solution."""
         t0 = time.perf_counter()
-        out = self._Mo @ z                               # the outputs now, y_a,0
-        bf = self._Mstep @ z                             # the model rows' b; F z; Y_free
+        bf = self._Mstep @ z                     # the model rows' b; F z; Y_free; y_a,0
+        out = bf[-self.d:]                       # the outputs now
         self.b[:] = bf[:self.p]
         h_u, c = self.h_u, self._c
         if self.l1:
@@ -1017,7 +994,9 @@ class SparsePlaneMPC(PlaneMPC):
             ra = ((refs[self.tracked] - out) / self.sigma).T.ravel()
             h_u[self._tp] = ra
             h_u[self._tp + self.tracked.size] = -ra
-            self._l1_input_bounds(dist, u_prev)
+            dr = np.repeat(dist, self.Nc)             # the |u + d| rows
+            h_u[self._ep] = -dr
+            h_u[self._ep + self.Nc] = dr
         else:
             zu = self._zu
             zu[:self.nz_plane] = z
@@ -1062,15 +1041,14 @@ class SparsePlaneMPC(PlaneMPC):
         binds (``_reach_lo`` .. ``_reach_hi``). ``bf`` is this step's ``_Mstep z``."""
         d, p, Rc = self.d, self.p, self.Rc
         nW = d * self.Np
-        free, shift = bf[p:p + nW], bf[p + nW:]
+        free, shift = bf[p:p + nW], bf[p + nW:p + 2 * nW]
         walls = offsets[:, Rc:].T                                    # (2 d, Np)
         hi = walls[:d].ravel() - free
         lo = np.negative(walls[d:].ravel()) - free
         room = np.concatenate([hi, -lo]) - self._any_reach2
-        hl, hu = self._bounds_buf
-        self._wall_bounds(lo, hi, room, z, u_prev, hl, hu)
-        np.add(np.minimum(hu, self._reach_hi), shift, out=self.x_u[self.iY:])
-        np.add(np.maximum(hl, self._reach_lo), shift, out=self.x_l[self.iY:])
+        self._wall_bounds(lo, hi, room, z, u_prev)
+        np.add(np.minimum(hi, self._reach_hi), shift, out=self.x_u[self.iY:])
+        np.add(np.maximum(lo, self._reach_lo), shift, out=self.x_l[self.iY:])
 
     def _predicted(self, x: np.ndarray, uf: np.ndarray, out: np.ndarray) -> np.ndarray:
         return x[self.iY:].reshape(self.d, self.Np).T + out
