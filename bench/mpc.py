@@ -13,7 +13,9 @@ same QPs from a second, identical run (deterministic), so their work does not si
 caches the next timed step uses (they ran between the timed steps before: measured side
 by side, l2 Np = 5, that made the controller step 1.7x and PIQP's solve 1.3x slower,
 0.28 vs 0.16 ms and 0.11 vs 0.085 ms). After the table, the ratios issue 18 names (one
-run: this machine's speed varies).
+run: this machine's speed varies), and beside the Np = 50 ones the floor under them: PIQP's
+own ``update()`` + ``solve()`` time (its ``compute_timings``, a third run of the same QPs)
+against the same Np = 5 step.
 
     .venv/bin/python bench/mpc.py [--steps 300] [--horizons 5,50] [--forms dense,sparse]
 """
@@ -36,10 +38,11 @@ def objective(q: dict, x: np.ndarray) -> float:
 
 
 def closed_loop(horizon: int, cost: str, steps: int, form: str,
-                each: Callable[[Any, Any], None] | None = None
+                each: Callable[[Any, Any], None] | None = None, own_timings: bool = False
                 ) -> tuple[Any, list[float], list[float]]:
     """The closed loop on the loopback plant for ``steps`` steps; ``each(ctl, st)`` after
-    every step. Deterministic: a second run sees the same QPs."""
+    every step. Deterministic: a second run sees the same QPs. ``own_timings``: PIQP
+    records its own ``update()`` and ``solve()`` times (``compute_timings``)."""
     from shovel.config.rig import load_config
     from shovel.planning.coarse.field import parse_field
     from shovel.planning.control.controller import PlaneController
@@ -59,6 +62,7 @@ def closed_loop(horizon: int, cost: str, steps: int, form: str,
     plant = LoopbackPlant(models, 0.001, init)
     ctl.reset(plant.counts())
     ctl.set_route(route, fld)
+    ctl.mpc.solver.settings.compute_timings = own_timings    # the route's solver
     piqp_ms, step_ms = [], []
     for _ in range(steps):
         st = ctl.step(plant.counts(), ctl.dt)
@@ -140,6 +144,14 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
 
     if with_peers:
         closed_loop(horizon, cost, steps, form, peers)
+    piqp_own: list[float] = []      # PIQP's own update + solve, a run of their own
+
+    def own(ctl, st):
+        if not st.fallback:
+            info = ctl.mpc.solver.result.info
+            piqp_own.append(1e3 * (info.update_time + info.solve_time))
+
+    closed_loop(horizon, cost, steps, form, own, own_timings=True)
 
     def stats(a):
         a = np.asarray(a)
@@ -148,7 +160,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
 
     return {"Np": horizon, "cost": cost, "form": ctl.mpc.form, "vars": ctl.mpc.n,
             "rows": ctl.mpc.m + getattr(ctl.mpc, "p", 0),
-            "piqp": stats(piqp_ms), "step": stats(step_ms),
+            "piqp": stats(piqp_ms), "step": stats(step_ms), "piqp_own": stats(piqp_own),
             "iterations": float(np.median(iterations)) if iterations else np.nan,
             "osqp": stats(osqp_ms),
             "highs": stats(highs_ms),
@@ -212,7 +224,9 @@ def ratios(rows: dict, sparse_from: dict) -> None:
         r = auto(cost, 50)
         if r is not None:
             lines.append(f"{cost} Np=50 step p99 / l2 Np=5 step p99: "
-                         f"{r['step'][1] / base['step'][1]:.1f}x (target <= {target:g}x)")
+                         f"{r['step'][1] / base['step'][1]:.1f}x (target <= {target:g}x); "
+                         f"PIQP alone (its own update + solve) at Np=50, p99 / l2 Np=5 "
+                         f"step p99: {r['piqp_own'][1] / base['step'][1]:.1f}x")
     r = auto("l1", 50)
     if r is not None and np.isfinite(r["highs"][1]):
         lines.append(f"l1 Np=50 step p99 / HiGHS p99 on the same LPs: "
