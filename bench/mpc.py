@@ -15,7 +15,8 @@ by side, l2 Np = 5, that made the controller step 1.7x and PIQP's solve 1.3x slo
 0.28 vs 0.16 ms and 0.11 vs 0.085 ms). After the table, the ratios issue 18 names (one
 run: this machine's speed varies), and beside the Np = 50 ones the floor under them: PIQP's
 own ``update()`` + ``solve()`` time (its ``compute_timings``, a third run of the same QPs)
-against the same Np = 5 step.
+against the same Np = 5 step, and that third run's whole step beside it (the machine's
+speed can change between the runs).
 
     .venv/bin/python bench/mpc.py [--steps 300] [--horizons 5,50] [--forms dense,sparse]
 """
@@ -151,7 +152,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
             info = ctl.mpc.solver.result.info
             piqp_own.append(1e3 * (info.update_time + info.solve_time))
 
-    closed_loop(horizon, cost, steps, form, own, own_timings=True)
+    _, _, own_step_ms = closed_loop(horizon, cost, steps, form, own, own_timings=True)
 
     def stats(a):
         a = np.asarray(a)
@@ -161,6 +162,7 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     return {"Np": horizon, "cost": cost, "form": ctl.mpc.form, "vars": ctl.mpc.n,
             "rows": ctl.mpc.m + getattr(ctl.mpc, "p", 0),
             "piqp": stats(piqp_ms), "step": stats(step_ms), "piqp_own": stats(piqp_own),
+            "own_step": stats(own_step_ms),
             "iterations": float(np.median(iterations)) if iterations else np.nan,
             "osqp": stats(osqp_ms),
             "highs": stats(highs_ms),
@@ -226,7 +228,8 @@ def ratios(rows: dict, sparse_from: dict) -> None:
             lines.append(f"{cost} Np=50 step p99 / l2 Np=5 step p99: "
                          f"{r['step'][1] / base['step'][1]:.1f}x (target <= {target:g}x); "
                          f"PIQP alone (its own update + solve) at Np=50, p99 / l2 Np=5 "
-                         f"step p99: {r['piqp_own'][1] / base['step'][1]:.1f}x")
+                         f"step p99: {r['piqp_own'][1] / base['step'][1]:.1f}x (its "
+                         f"run's whole step: {r['own_step'][1] / base['step'][1]:.1f}x)")
     r = auto("l1", 50)
     if r is not None and np.isfinite(r["highs"][1]):
         lines.append(f"l1 Np=50 step p99 / HiGHS p99 on the same LPs: "
