@@ -1027,7 +1027,7 @@ class SparsePlaneMPC(PlaneMPC):
             self.b[self._du0] = u_prev
 
     def dense_point(self, x: np.ndarray) -> np.ndarray:
-        v = np.array(x[:self.iG + self.nG], dtype=float)
+        v = super().dense_point(x)
         if not self.l1:
             return v
         nU = self.nU                                    # |du| = du+ + du- at the optimum
