@@ -75,10 +75,12 @@ def closed_loop(horizon: int, cost: str, steps: int, form: str,
     return ctl, piqp_ms, step_ms
 
 
-def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto") -> dict:
+def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto",
+        floor: bool = False) -> dict:
     """One row: PIQP and the controller step timed on a run of their own (nothing else
     between the steps but the plant), then the same run again with the peers handed
-    every step's QP (their work would otherwise sit in the caches the next step uses)."""
+    every step's QP (their work would otherwise sit in the caches the next step uses);
+    ``floor``: a third run with PIQP's own timings (the rows the ratios compare)."""
     import osqp
     import scipy.sparse as sp
     from scipy.optimize import linprog
@@ -146,13 +148,15 @@ def run(horizon: int, cost: str, steps: int, with_peers: bool, form: str = "auto
     if with_peers:
         closed_loop(horizon, cost, steps, form, peers)
     piqp_own: list[float] = []      # PIQP's own update + solve, a run of their own
+    own_step_ms: list[float] = []
 
     def own(ctl, st):
         if not st.fallback:
             info = ctl.mpc.solver.result.info
             piqp_own.append(1e3 * (info.update_time + info.solve_time))
 
-    _, _, own_step_ms = closed_loop(horizon, cost, steps, form, own, own_timings=True)
+    if floor:
+        _, _, own_step_ms = closed_loop(horizon, cost, steps, form, own, own_timings=True)
 
     def stats(a):
         a = np.asarray(a)
@@ -195,12 +199,13 @@ def main() -> None:
     for cost in args.costs.split(","):
         for h in (int(v) for v in args.horizons.split(",")):
             for form in args.forms.split(","):
-                r = run(h, cost, args.steps, not args.no_peers, form)
+                auto = "sparse" if h >= SPARSE_FROM_HORIZON[cost] else "dense"
+                r = run(h, cost, args.steps, not args.no_peers, form,
+                        floor=form == auto and h == 50)
                 rows[cost, h, form] = r
                 hi = "–" if cost == "l2" else f"{r['highs'][0]:.3f} / {r['highs'][1]:.3f}"
                 gh = "–" if cost == "l2" else f"{r['gap_highs']:.1e}"
                 dh = "–" if cost == "l2" else f"{r['du_highs']:.1e}"
-                auto = "sparse" if h >= SPARSE_FROM_HORIZON[cost] else "dense"
                 mark = " (auto)" if form == auto else ""
                 print(f"| {cost} | {h} | {form}{mark} | {r['vars']} x {r['rows']} | "
                       f"{r['piqp'][0]:.3f} / {r['piqp'][1]:.3f} | {r['iterations']:.0f}, "
